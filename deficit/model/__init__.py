@@ -1,0 +1,1 @@
+"""Characters: skeleton + muscle set."""
