@@ -1,0 +1,82 @@
+"""The muscle-actuated humanoid in PyBullet: one simulation with the muscle layer in the loop.
+
+`MuscleSim.step(excitation)` advances one physics step (240 Hz by default):
+    link frames (one getLinkStates call) -> muscle lengths -> activation dynamics -> Hill forces
+    -> joint torques (one setJointMotorControlMultiDofArray call) -> stepSimulation.
+There is no other actuator: motors are disabled at load, no external force is ever applied.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ._quiet import import_pybullet, quiet_c_stdout
+
+pybullet = import_pybullet()
+from pybullet_utils.bullet_client import BulletClient  # noqa: E402
+
+from .fatigue import FirstOrderActivation, ThreeCCrActivation
+from .model import Character
+from .model.humanoid import DEFAULT_SOLVER_ITERATIONS, DEFAULT_TIMESTEP_S, load_humanoid, make_world
+from .model.kinematics import link_frames_from_pybullet
+from .model.state import StateIO
+
+
+class MuscleSim:
+    def __init__(self, character: Character, timestep_s: float = DEFAULT_TIMESTEP_S,
+                 solver_iterations: int = DEFAULT_SOLVER_ITERATIONS, fatigue: bool = False,
+                 keep_passive: bool = False, client: BulletClient | None = None):
+        self.character = character
+        with quiet_c_stdout():
+            self.p = client or BulletClient(pybullet.DIRECT)
+            self.plane = make_world(self.p, timestep_s, solver_iterations)
+            self.body = load_humanoid(self.p)
+        self.timestep_s = timestep_s
+        self.spec = character.spec
+        self.io = StateIO(self.p, self.body, self.spec)
+        self.muscles = character.muscle_layer(keep_passive=keep_passive)
+        M = self.muscles.M
+        self.activation = ThreeCCrActivation(M) if fatigue else FirstOrderActivation(M)
+        self.links = list(range(len(self.spec.joints)))
+        self.last_torque = np.zeros(self.io.ndof)
+        self.last_state = None
+        self.time_s = 0.0
+
+    def close(self) -> None:
+        try:
+            self.p.disconnect()
+        except Exception:
+            pass
+
+    def set_strength(self, scales: np.ndarray) -> None:
+        self.muscles.set_strength(scales)
+
+    def link_frames(self):
+        return link_frames_from_pybullet(self.p, self.body, self.links)
+
+    def reset(self, base_pos, base_quat, joint_q, base_lin_vel=(0, 0, 0), base_ang_vel=(0, 0, 0), joint_qd=None,
+              activation: float = 0.0):
+        self.io.reset(base_pos, base_quat, joint_q, base_lin_vel, base_ang_vel, joint_qd)
+        self.muscles.reset()
+        self.activation.reset(activation)
+        self.time_s = 0.0
+        pos, rot = self.link_frames()
+        self.muscles.step(pos, rot, self.activation.a, 0.0)  # initialise l̄ history
+
+    def step(self, excitation: np.ndarray) -> np.ndarray:
+        """One physics step with the given excitation (desired activation) per muscle; returns torques."""
+        pos, rot = self.link_frames()
+        a = self.activation.step(excitation, self.timestep_s)
+        tau, st = self.muscles.step(pos, rot, a, self.timestep_s)
+        self.io.apply_torques(tau)
+        self.p.stepSimulation()
+        self.time_s += self.timestep_s
+        self.last_torque = tau
+        self.last_state = st
+        return tau
+
+    def pelvis_height_m(self) -> float:
+        return float(self.p.getBasePositionAndOrientation(self.body)[0][1])
+
+    def contacts(self) -> list[tuple[int, float]]:
+        """(link index, normal force N) of every contact between the humanoid and the ground."""
+        return [(c[3], c[9]) for c in self.p.getContactPoints(self.body, self.plane)]

@@ -1,0 +1,86 @@
+"""Activation dynamics: first-order (Thelen 2003) or the 3CC-r fatigue model (MuscleVAE A.3).
+
+Both map a desired activation (excitation) per muscle to the activation realized this step.
+3CC-r (Looft et al. 2018; MuscleVAE eq. 26-28, clip of eq. 33-37): compartments M_A (= activation),
+M_R (resting) and M_F (fatigued), fractions of the motor pool, M_A + M_R + M_F = 1.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+TAU_ACT_S = 0.010  # activation time constant (Thelen 2003)
+TAU_DEACT_S = 0.040  # deactivation time constant (Thelen 2003)
+
+
+class FirstOrderActivation:
+    """da/dt = (u - a) / tau(u, a), tau = tau_act (0.5 + 1.5 a) if u > a else tau_deact / (0.5 + 1.5 a)."""
+
+    def __init__(self, n: int, tau_act_s: float = TAU_ACT_S, tau_deact_s: float = TAU_DEACT_S):
+        self.n = n
+        self.tau_act_s, self.tau_deact_s = tau_act_s, tau_deact_s
+        self.a = np.zeros(n)
+
+    def reset(self, a0: np.ndarray | float = 0.0) -> None:
+        self.a = np.full(self.n, 0.0) + a0
+
+    def step(self, u: np.ndarray, dt_s: float) -> np.ndarray:
+        u = np.clip(u, 0.0, 1.0)
+        a = self.a
+        s = 0.5 + 1.5 * a
+        tau = np.where(u > a, self.tau_act_s * s, self.tau_deact_s / s)
+        # exact exponential step for a frozen tau: stable for any dt
+        self.a = u + (a - u) * np.exp(-dt_s / tau)
+        return self.a
+
+
+@dataclass
+class ThreeCCrParams:
+    """Appendix C.1 of the MuscleVAE supplementary."""
+
+    F: float = 0.01  # fatigue rate, 1/s
+    R: float = 0.002  # recovery rate, 1/s
+    LD: float = 50.0  # development factor, 1/s
+    LR: float = 50.0  # relaxation factor, 1/s
+    r: float = 2.0  # rest recovery multiplier
+
+
+class ThreeCCrActivation:
+    """3CC-r with the activation clip: the desired activation is clipped to what the compartments allow."""
+
+    def __init__(self, n: int, params: ThreeCCrParams | None = None):
+        self.n = n
+        self.p = params or ThreeCCrParams()
+        self.reset()
+
+    def reset(self, a0: np.ndarray | float = 0.0) -> None:
+        self.MA = np.zeros(self.n) + a0
+        self.MF = np.zeros(self.n)
+        self.MR = 1.0 - self.MA - self.MF
+
+    @property
+    def a(self) -> np.ndarray:
+        return self.MA
+
+    def bounds(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Feasible next activation range (eq. 34-35)."""
+        p, a = self.p, self.MA
+        K = 1.0 - dt_s * p.F
+        lb = np.maximum(0.0, K * a - dt_s * p.LR * a)
+        ub = np.minimum(1.0, K * a + dt_s * p.LD * self.MR)
+        return lb, ub
+
+    def step(self, a_desired: np.ndarray, dt_s: float) -> np.ndarray:
+        p, a = self.p, self.MA
+        K = 1.0 - dt_s * p.F
+        lb, ub = self.bounds(dt_s)
+        a_new = np.clip(a_desired, lb, ub)  # eq. 36
+        C = (a_new - K * a) / dt_s  # eq. 37
+        Rr = np.where(a >= a_desired, p.r * p.R, p.R)  # eq. 27 (u ~ desired load)
+        dMR = -C + Rr * self.MF
+        dMF = p.F * a - Rr * self.MF
+        self.MR = np.clip(self.MR + dt_s * dMR, 0.0, 1.0)
+        self.MF = np.clip(self.MF + dt_s * dMF, 0.0, 1.0)
+        self.MA = a_new
+        return a_new

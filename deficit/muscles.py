@@ -1,0 +1,310 @@
+"""Hill-type muscles routed as LBS polylines, vectorized over all muscles (MuscleVAE appendix A).
+
+One `MuscleLayer` evaluates, per simulation step and without a Python loop over muscles:
+    anchors   p = Σ_i w_i T_i x_i'                     (eq. 18, linear blend skinning)
+    length    l = Σ_k ||p_{k+1} - p_k||                (eq. 19)
+    l̄        = (l / l_ori - l_Tnorm) / l_MTnorm        (eq. 23), l̄' by finite difference (eq. 24)
+    force     f = f0 · s · (a f_l(l̄) f_v(l̄') + f_PE(l̄))   (eq. 22/25; s = strength scale)
+    torques   τ = Σ_k J_kᵀ f_k (forces along each segment at both anchors, eq. 20), from our own
+              kinematics: for the joint carrying body b, a force F at point x contributes
+              (x - c_joint) × F if b is in the joint's subtree; spherical joints take the
+              child-frame components, revolute joints the projection on their axis.
+Muscle forces are internal (each segment pulls its two ends together), so their net force and
+moment on the whole body vanish and no root wrench exists: only joint torques are applied.
+
+Strength scales multiply f0, and by default also the passive force (as OpenSim and MASS do);
+`keep_passive=True` keeps passive force at full strength.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .model.humanoid import HumanoidSpec
+from .model.kinematics import forward_kinematics, rest_pose
+from .model.muscleset import MuscleSetFile
+
+LBS_RADIUS_M = 0.08  # Lee et al. 2019: intermediate waypoints this close to a joint are blended
+KPE = 4.0  # passive force-length shape (Thelen 2003 / MASS)
+E0 = 0.6  # passive strain at f0
+FV_VMAX = 10.0  # max shortening velocity, l̄ per second (eq. 25)
+
+
+def force_length_active(lbar: np.ndarray) -> np.ndarray:
+    """Normalized active force-length curve f_l(l̄) = exp(-(l̄-1)²/0.5) (eq. 25)."""
+    return np.exp(-((lbar - 1.0) ** 2) / 0.5)
+
+
+def force_velocity(lbar_dot: np.ndarray) -> np.ndarray:
+    """Normalized force-velocity curve f_v(l̄') (eq. 25); l̄' in 1/s, >0 lengthening."""
+    v = np.clip(np.asarray(lbar_dot, dtype=float), -FV_VMAX, None)
+    vs = np.minimum(v, 0.0)
+    out = (-FV_VMAX - vs) / (-FV_VMAX + 5.0 * vs)
+    pos = v > 0.0
+    if pos.any():
+        vp = v[pos]
+        out[pos] = 1.5 + 0.5 * (-FV_VMAX + vp) / (37.8 * vp + FV_VMAX)
+    return out
+
+
+def force_length_passive(lbar: np.ndarray) -> np.ndarray:
+    """Normalized passive force (exp(kPE (l̄-1)/e0) - 1) / (exp(kPE) - 1) for l̄ > 1, else 0."""
+    x = np.maximum(lbar - 1.0, 0.0)
+    return (np.exp(KPE * x / E0) - 1.0) / (np.exp(KPE) - 1.0)
+
+
+@dataclass
+class MuscleState:
+    """Per-step muscle quantities, shapes (M,)."""
+
+    length_m: np.ndarray
+    lbar: np.ndarray
+    lbar_dot: np.ndarray
+    force_n: np.ndarray
+    active_capacity_n: np.ndarray  # f0 s f_l f_v : force per unit activation
+    passive_n: np.ndarray
+
+
+class MuscleLayer:
+    """Vectorized evaluation of a muscle set on the humanoid."""
+
+    def __init__(self, spec: HumanoidSpec, mfile: MuscleSetFile, keep_passive: bool = False,
+                 force_velocity_on: bool = True, lbs_radius_m: float = LBS_RADIUS_M):
+        self.spec = spec
+        self.mfile = mfile
+        self.keep_passive = keep_passive
+        self.force_velocity_on = force_velocity_on
+        muscles = mfile.muscles
+        self.names = [m.name for m in muscles]
+        self.index = {n: i for i, n in enumerate(self.names)}
+        M = self.M = len(muscles)
+        self.f0 = np.array([m.f0_n for m in muscles])
+        self.l_tnorm = np.array([m.l_tnorm for m in muscles])
+        self.l_mtnorm = np.array([m.l_mtnorm for m in muscles])
+        self.strength = np.ones(M)
+
+        link_index = {b.name: b.index for b in spec.bodies.values()}
+        link_index["base"] = 0  # root is fixed to base: same frame
+        # rest-pose frames (all URDF rpy are zero: rotations are identity at rest)
+        rest_pos, rest_rot = forward_kinematics(spec, np.zeros(3), np.array([0, 0, 0, 1.0]), rest_pose(spec))
+        self._rest_pos = rest_pos
+        body_com_rest = {b.name: rest_pos[link_index[b.name]] + b.com_m for b in spec.bodies.values() if b.name != "base"}
+
+        # anchors, each with up to 2 (body, local point, weight) entries -> "points"
+        anchor_muscle, pt_anchor, pt_link, pt_local, pt_w = [], [], [], [], []
+        seg_from, seg_to, seg_muscle = [], [], []
+        self.anchor_count = np.zeros(M, dtype=int)
+        blend_joints = [j for j in spec.joints if j.ndof > 0]
+        a_id = 0
+        for mi, m in enumerate(muscles):
+            n = len(m.anchors)
+            self.anchor_count[mi] = n
+            for k, (body, local) in enumerate(m.anchors):
+                li = link_index[body]
+                world = rest_pos[li] + local
+                entries = [(li, local, 1.0)]
+                if 0 < k < n - 1:
+                    best = None
+                    for j in blend_joints:
+                        c = rest_pos[j.index]
+                        d = np.linalg.norm(world - c)
+                        if d < lbs_radius_m and body in (j.parent if j.parent != "base" else "root", j.child):
+                            if best is None or d < best[0]:
+                                best = (d, j)
+                    if best is not None:
+                        j = best[1]
+                        pair = [j.child, j.parent if j.parent != "base" else "root"]
+                        ws = np.array([1.0 / np.sqrt(max(np.linalg.norm(world - body_com_rest[b]), 1e-3)) for b in pair])
+                        ws /= ws.sum()
+                        entries = [(link_index[b], world - rest_pos[link_index[b]], w) for b, w in zip(pair, ws)]
+                for li2, loc, w in entries:
+                    pt_anchor.append(a_id)
+                    pt_link.append(li2)
+                    pt_local.append(loc)
+                    pt_w.append(w)
+                anchor_muscle.append(mi)
+                if k < n - 1:
+                    seg_from.append(a_id)
+                    seg_to.append(a_id + 1)
+                    seg_muscle.append(mi)
+                a_id += 1
+        self.A = a_id
+        self.anchor_muscle = np.array(anchor_muscle)
+        self.pt_anchor = np.array(pt_anchor)
+        self.pt_link = np.array(pt_link)
+        self.pt_local = np.array(pt_local)
+        self.pt_w = np.array(pt_w)
+        self.seg_from = np.array(seg_from)
+        self.seg_to = np.array(seg_to)
+        self.seg_muscle = np.array(seg_muscle)
+        self.seg_start = np.searchsorted(self.seg_muscle, np.arange(M))  # segments are contiguous per muscle
+        self.pt_muscle = self.anchor_muscle[self.pt_anchor]
+        self.pt_start = np.searchsorted(self.pt_muscle, np.arange(M))
+        nl = len(spec.joints)  # PyBullet links 0..14
+        self.n_links = nl
+        P = len(pt_link)
+        # Linear structure of the routing: with T (4*nl, 3) stacking [R_b^T; o_b^T] per link,
+        #   point positions = D @ T, blended anchors = W @ D @ T, segment vectors = C @ T
+        D = np.zeros((P, 4 * nl))
+        for i, (li, loc) in enumerate(zip(pt_link, pt_local)):
+            D[i, 4 * li:4 * li + 3] = loc
+            D[i, 4 * li + 3] = 1.0
+        W = np.zeros((self.A, P))
+        W[self.pt_anchor, np.arange(P)] = self.pt_w
+        S = np.zeros((len(seg_from), self.A))
+        S[np.arange(len(seg_from)), self.seg_from] = -1.0
+        S[np.arange(len(seg_from)), self.seg_to] = 1.0
+        self.WD = W @ D  # (A, 4nl)
+        self.C = S @ self.WD  # (S, 4nl)
+        self.C_T = np.ascontiguousarray(self.C.T)
+        # joint structure: subtree indicator (J, nl)
+        self.joints = spec.actuated_joints
+        self.J = len(self.joints)
+        child_links = {b.name: b.index for b in spec.bodies.values()}
+        sub = np.zeros((self.J, nl))
+        for jj, j in enumerate(self.joints):
+            names = {j.child}
+            changed = True
+            while changed:
+                changed = False
+                for jt in spec.joints:
+                    if jt.parent in names and jt.child not in names:
+                        names.add(jt.child)
+                        changed = True
+            for b in names:
+                sub[jj, child_links[b]] = 1.0
+        self.sub = sub
+        self.joint_link = np.array([j.index for j in self.joints])
+        self.spherical = np.array([j.kind == "spherical" for j in self.joints])
+        self.sph_idx = np.where(self.spherical)[0]
+        self.rev_idx = np.where(~self.spherical)[0]
+        self.rev_axis = np.array([self.joints[i].axis for i in self.rev_idx])
+        self._rev_axis_is_z = bool(np.allclose(self.rev_axis, [0.0, 0.0, 1.0]))
+        self.ndof = int(sum(j.ndof for j in self.joints))
+        sph_dofs, rev_dofs, k = [], [], 0
+        for j in self.joints:
+            if j.kind == "spherical":
+                sph_dofs.append([k, k + 1, k + 2])
+            else:
+                rev_dofs.append(k)
+            k += j.ndof
+        self.sph_dofs = np.array(sph_dofs)
+        self.rev_dofs = np.array(rev_dofs)
+        self._T = np.empty((nl, 4, 3))
+        self._pe_norm = 1.0 / (np.exp(KPE) - 1.0)
+        self._inv_mtnorm = 1.0 / self.l_mtnorm
+        self.rest_length_m = self.lengths(rest_pos, rest_rot)
+        self._inv_rest = 1.0 / self.rest_length_m
+        self._prev_lbar: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ geometry
+    def _stack(self, link_pos: np.ndarray, link_rot: np.ndarray) -> np.ndarray:
+        T = self._T
+        T[:, :3, :] = link_rot.transpose(0, 2, 1)
+        T[:, 3, :] = link_pos
+        return T.reshape(-1, 3)
+
+    def anchors_world(self, link_pos, link_rot) -> np.ndarray:
+        """(A, 3) blended anchor positions (eq. 18)."""
+        return self.WD @ self._stack(link_pos, link_rot)
+
+    def lengths(self, link_pos, link_rot) -> np.ndarray:
+        seg = self.C @ self._stack(link_pos, link_rot)
+        return np.add.reduceat(np.sqrt(np.einsum("ij,ij->i", seg, seg)), self.seg_start)
+
+    def _geometry(self, link_pos, link_rot):
+        seg = self.C @ self._stack(link_pos, link_rot)
+        seg_len = np.sqrt(np.einsum("ij,ij->i", seg, seg))
+        unit = seg / seg_len[:, None]
+        length = np.add.reduceat(seg_len, self.seg_start)
+        return unit, length
+
+    # ------------------------------------------------------------------ dynamics
+    def normalized_length(self, length_m: np.ndarray) -> np.ndarray:
+        return (length_m * self._inv_rest - self.l_tnorm) * self._inv_mtnorm
+
+    def reset(self) -> None:
+        self._prev_lbar = None
+
+    def set_strength(self, scales: np.ndarray) -> None:
+        s = np.asarray(scales, dtype=float)
+        if s.shape != (self.M,) or np.any(s < 0) or np.any(s > 1):
+            raise ValueError(f"strength scales must be {self.M} values in [0, 1]")
+        self.strength = s.copy()
+
+    def muscle_state(self, length_m: np.ndarray, dt_s: float) -> MuscleState:
+        lbar = (length_m * self._inv_rest - self.l_tnorm) * self._inv_mtnorm
+        if self._prev_lbar is None or dt_s <= 0:
+            lbar_dot = np.zeros_like(lbar)
+        else:
+            lbar_dot = (lbar - self._prev_lbar) / dt_s
+        d = lbar - 1.0
+        fl = np.exp(d * d * -2.0)
+        f0s = self.f0 * self.strength
+        active = f0s * fl
+        if self.force_velocity_on:
+            active *= force_velocity(lbar_dot)
+        x = np.maximum(d, 0.0)
+        passive = (self.f0 if self.keep_passive else f0s) * ((np.exp(x * (KPE / E0)) - 1.0) * self._pe_norm)
+        return MuscleState(length_m, lbar, lbar_dot, np.zeros_like(lbar), active, passive)
+
+    def _link_wrench_to_dofs(self, Q: np.ndarray, link_pos, link_rot) -> np.ndarray:
+        """Generalized forces (..., ndof) from link gradients Q (..., nl, 4, 3) = dW/dT."""
+        Mb = Q[..., :3, :]  # Σ x_local F_world^T per link
+        fb = Q[..., 3, :]  # net force per link
+        A = np.matmul(link_rot, Mb)  # Σ (R x) F^T
+        mo = np.empty(fb.shape)
+        # moment of the link's point forces about the world origin: Σ (R x) × F + o × f
+        o = link_pos
+        mo[..., 0] = A[..., 1, 2] - A[..., 2, 1] + o[:, 1] * fb[..., 2] - o[:, 2] * fb[..., 1]
+        mo[..., 1] = A[..., 2, 0] - A[..., 0, 2] + o[:, 2] * fb[..., 0] - o[:, 0] * fb[..., 2]
+        mo[..., 2] = A[..., 0, 1] - A[..., 1, 0] + o[:, 0] * fb[..., 1] - o[:, 1] * fb[..., 0]
+        SM = np.matmul(self.sub, mo)  # (..., J, 3)
+        SF = np.matmul(self.sub, fb)
+        c = link_pos[self.joint_link]
+        tw = SM
+        tw[..., 0] -= c[:, 1] * SF[..., 2] - c[:, 2] * SF[..., 1]
+        tw[..., 1] -= c[:, 2] * SF[..., 0] - c[:, 0] * SF[..., 2]
+        tw[..., 2] -= c[:, 0] * SF[..., 1] - c[:, 1] * SF[..., 0]
+        # express in joint coordinates: child-frame components (spherical), axis projection (revolute)
+        Rc = link_rot[self.joint_link]  # (J, 3, 3)
+        loc = np.matmul(tw[..., None, :], Rc)[..., 0, :]  # (..., J, 3) = R^T tau
+        out = np.empty(tw.shape[:-2] + (self.ndof,))
+        out[..., self.sph_dofs] = loc[..., self.sph_idx, :]
+        out[..., self.rev_dofs] = loc[..., self.rev_idx, 2] if self._rev_axis_is_z else \
+            np.einsum("...jk,jk->...j", loc[..., self.rev_idx, :], self.rev_axis)
+        return out
+
+    def step(self, link_pos, link_rot, activation: np.ndarray, dt_s: float):
+        """Evaluate forces for activations a (M,) and return (joint torques (ndof,), MuscleState)."""
+        unit, length = self._geometry(link_pos, link_rot)
+        st = self.muscle_state(length, dt_s)
+        self._prev_lbar = st.lbar
+        f = np.asarray(activation) * st.active_capacity_n + st.passive_n
+        st.force_n = f
+        tau = self.torques_from_forces(unit, f, link_pos, link_rot)
+        return tau, st
+
+    def torques_from_forces(self, unit, force_n, link_pos, link_rot) -> np.ndarray:
+        """Joint torques (ndof,) of muscle tensions force_n (M,) along the current path."""
+        g = unit * (-force_n[self.seg_muscle])[:, None]
+        Q = (self.C_T @ g).reshape(self.n_links, 4, 3)
+        return self._link_wrench_to_dofs(Q, link_pos, link_rot)
+
+    def moment_arms(self, link_pos, link_rot) -> tuple[np.ndarray, np.ndarray]:
+        """Generalized force per newton of tension for every muscle: G (ndof, M), equal to -dl/dq.
+
+        Also returns the muscle lengths (M,). Rotational DoFs: metres (N·m per N).
+        """
+        unit, length = self._geometry(link_pos, link_rot)
+        per_seg = self.C[:, :, None] * (-unit)[:, None, :]  # (S, 4nl, 3)
+        Q = np.add.reduceat(per_seg, self.seg_start, axis=0).reshape(self.M, self.n_links, 4, 3)
+        G = self._link_wrench_to_dofs(Q, link_pos, link_rot)  # (M, ndof)
+        return np.ascontiguousarray(G.T), length
+
+    def anchor_polylines(self, link_pos, link_rot) -> list[np.ndarray]:
+        """Per muscle, its (n_anchors, 3) world polyline (for drawing)."""
+        anchors = self.anchors_world(link_pos, link_rot)
+        starts = np.concatenate([[0], np.cumsum(self.anchor_count)])
+        return [anchors[starts[i]:starts[i + 1]] for i in range(self.M)]

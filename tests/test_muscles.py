@@ -1,0 +1,179 @@
+"""Muscle mechanics of the humanoid: routing, moment arms, forces, torques (issue 2, section 5)."""
+import numpy as np
+import pytest
+
+from deficit.model.kinematics import axis_angle_to_quat, quat_mul, rest_pose
+from deficit.muscles import force_length_active, force_length_passive, force_velocity
+
+from _helpers import frames, random_pose
+
+# sign conventions of the humanoid (x forward, y up, z right): see deficit/model/humanoid.py
+PRIMARY_ACTIONS = [
+    # (group, dof for the right side, sign of the torque for that action on the right side, action)
+    ("gluteus_medius", "right_hip.x", -1, "hip abduction"),
+    ("vasti", "right_knee", +1, "knee extension"),
+    ("hamstrings", "right_knee", -1, "knee flexion"),
+    ("hamstrings", "right_hip.z", -1, "hip extension"),
+    ("soleus", "right_ankle.z", -1, "plantarflexion"),
+    ("gastrocnemius", "right_ankle.z", -1, "plantarflexion"),
+    ("tibialis_anterior", "right_ankle.z", +1, "dorsiflexion"),
+    ("iliopsoas", "right_hip.z", +1, "hip flexion"),
+    ("deltoid", "right_shoulder.x", -1, "shoulder abduction"),
+    ("supraspinatus", "right_shoulder.x", -1, "shoulder abduction"),
+    ("biceps", "right_elbow", +1, "elbow flexion"),
+    ("triceps", "right_elbow", -1, "elbow extension"),
+]
+MIRRORED_SIGN = {".x": -1, ".y": -1, ".z": +1, "": +1}  # z -> -z mirror flips x and y rotations
+
+
+def _fd_moment_arms(layer, spec, q, eps=1e-6):
+    """-dl/dq by central differences; spherical joints perturbed in their child frame."""
+    cols = []
+    for ji, j in enumerate(spec.actuated_joints):
+        axes = np.eye(3) if j.kind == "spherical" else [None]
+        for ax in axes:
+            ls = []
+            for sgn in (+1, -1):
+                qq = list(q)
+                if j.kind == "spherical":
+                    qq[ji] = quat_mul(np.asarray(q[ji]), axis_angle_to_quat(ax, sgn * eps))
+                else:
+                    qq[ji] = q[ji] + sgn * eps
+                ls.append(layer.lengths(*frames(spec, qq)))
+            cols.append(-(ls[0] - ls[1]) / (2 * eps))
+    return np.array(cols)
+
+
+def test_model_invariants(character):
+    names = character.muscle_names
+    assert len(names) >= 100 and len(set(names)) == len(names)
+    assert len(character.spec.dof_names) == 28
+    for side in ("right", "left"):
+        assert sum(n.endswith("_r" if side == "right" else "_l") for n in names) == len(names) // 2
+    required = ["gluteus_maximus", "gluteus_medius", "iliopsoas", "hamstrings", "quadriceps", "vasti",
+                "tibialis_anterior", "gastrocnemius", "soleus", "plantar_flexors", "shoulder_abductors"]
+    for g in required:
+        for side in ("left", "right", "both"):
+            assert character.resolve(g, side), (g, side)
+    thesis = ["gluteus_maximus", "gluteus_medius", "psoas_major", "iliacus", "semitendinosus",
+              "semimembranosus", "biceps_femoris", "rectus_femoris", "vastus_medialis", "vastus_lateralis",
+              "vastus_intermedius", "tibialis_anterior", "gastrocnemius_lateralis", "gastrocnemius_medialis",
+              "supraspinatus", "deltoid", "trapezius", "serratus_anterior", "soleus"]
+    for m in thesis:
+        assert any(n.startswith(m) for n in names), m
+    assert set(character.resolve("plantar_flexors")) == set(character.resolve("gastrocnemius")) | set(character.resolve("soleus"))
+    with pytest.raises(KeyError, match="gluteus_medius"):
+        character.resolve("gluteus_medus")
+
+
+def test_moment_arms_match_finite_differences(character, layer):
+    rng = np.random.default_rng(7)
+    spec = character.spec
+    for _ in range(3):
+        q = random_pose(spec, rng)
+        G, _ = layer.moment_arms(*frames(spec, q))
+        G_fd = _fd_moment_arms(layer, spec, q)
+        assert G.shape == G_fd.shape == (28, layer.M)
+        assert np.abs(G - G_fd).max() < 1e-6, np.abs(G - G_fd).max()
+        assert np.abs(G).max() > 0.03  # not trivially zero
+
+
+def test_torques_equal_moment_arms_times_force(character, layer):
+    rng = np.random.default_rng(3)
+    q = random_pose(character.spec, rng)
+    pos, rot = frames(character.spec, q)
+    G, _ = layer.moment_arms(pos, rot)
+    f = rng.uniform(0, 500, layer.M)
+    unit, _ = layer._geometry(pos, rot)
+    tau = layer.torques_from_forces(unit, f, pos, rot)
+    assert np.allclose(tau, G @ f, atol=1e-9)
+
+
+def test_muscle_forces_are_internal(character, layer):
+    """Σ forces and Σ moments of all anchor forces vanish: no net wrench on the body."""
+    rng = np.random.default_rng(11)
+    q = random_pose(character.spec, rng)
+    pos, rot = frames(character.spec, q)
+    anchors = layer.anchors_world(pos, rot)
+    f = rng.uniform(10, 1000, layer.M)
+    seg = anchors[layer.seg_to] - anchors[layer.seg_from]
+    u = seg / np.linalg.norm(seg, axis=1, keepdims=True)
+    g = u * f[layer.seg_muscle][:, None]
+    F = np.zeros_like(anchors)
+    np.add.at(F, layer.seg_from, g)  # eq. 20: f_k^+ towards the next anchor
+    np.add.at(F, layer.seg_to, -g)  # f_k^- towards the previous anchor
+    assert np.abs(F).max() > 10  # forces are really there
+    assert np.linalg.norm(F.sum(0)) < 1e-8
+    assert np.linalg.norm(np.cross(anchors, F).sum(0)) < 1e-8
+
+
+def test_force_scales_linearly_with_strength(character):
+    layer = character.muscle_layer()
+    pos, rot = frames(character.spec, random_pose(character.spec, np.random.default_rng(5)))
+    a = np.full(layer.M, 0.5)
+    forces = []
+    for s in (1.0, 0.6, 0.2, 0.0):
+        layer.reset()
+        layer.set_strength(np.full(layer.M, s))
+        _, st = layer.step(pos, rot, a, 1 / 240)
+        forces.append(st.force_n)
+        if s == 0.0:
+            assert np.all(st.active_capacity_n == 0) and np.all(st.force_n == 0)
+    assert np.allclose(forces[1], 0.6 * forces[0]) and np.allclose(forces[2], 0.2 * forces[0])
+    # keep_passive: strength 0 removes the active force only
+    lp = character.muscle_layer(keep_passive=True)
+    lp.set_strength(np.zeros(lp.M))
+    _, st = lp.step(pos, rot, a, 1 / 240)
+    assert np.all(st.active_capacity_n == 0) and np.allclose(st.force_n, st.passive_n)
+
+
+def test_force_curves():
+    assert force_length_active(np.array([1.0]))[0] == pytest.approx(1.0)
+    assert force_length_active(np.array([0.5]))[0] == pytest.approx(np.exp(-0.5))
+    assert force_velocity(np.array([0.0]))[0] == pytest.approx(1.0)
+    assert force_velocity(np.array([-10.0]))[0] == pytest.approx(0.0)
+    assert force_velocity(np.array([-2.0]))[0] < 1.0 < force_velocity(np.array([2.0]))[0] < 1.52
+    assert force_length_passive(np.array([0.9]))[0] == 0.0
+    assert force_length_passive(np.array([1.6]))[0] == pytest.approx(1.0)
+
+
+def test_every_dof_driven_both_ways(character, layer):
+    for pose in (rest_pose(character.spec), random_pose(character.spec, np.random.default_rng(2), 0.4)):
+        G, _ = layer.moment_arms(*frames(character.spec, pose))
+        for k, d in enumerate(character.spec.dof_names):
+            assert (G[k] > 2e-3).sum() >= 1 and (G[k] < -2e-3).sum() >= 1, d
+
+
+@pytest.mark.parametrize("group,dof,sign,action", PRIMARY_ACTIONS)
+def test_primary_action_signs(character, layer, rest_frames, group, dof, sign, action):
+    G, _ = layer.moment_arms(*rest_frames)
+    dofs = character.spec.dof_names
+    for side, suffix in (("right", "right_"), ("left", "left_")):
+        d = dof.replace("right_", suffix)
+        s = sign * (MIRRORED_SIGN[d[d.rfind("."):]] if (side == "left" and "." in d) else 1)
+        for m in character.resolve(group, side):
+            r = G[dofs.index(d), character.muscle_names.index(m)]
+            assert s * r > 5e-3, f"{m} should produce {action} about {d}: moment arm {r:.4f} m"
+
+
+# Published adult moment-arm ranges (m) at the anatomical position, scaled by stature 1.62/1.75.
+STATURE_SCALE = 1.62 / 1.75
+RANGES = [
+    ("gluteus_medius", "right_hip.x", 0.040, 0.070, "Nemeth & Ohlsen 1985; Dostal & Andrews 1981"),
+    ("vasti", "right_knee", 0.035, 0.055, "Buford et al. 1997; Krevolin et al. 2004 (patellar tendon)"),
+    ("soleus", "right_ankle.z", 0.040, 0.060, "Maganaris et al. 1998 (Achilles tendon, rest)"),
+    ("tibialis_anterior", "right_ankle.z", 0.030, 0.050, "Maganaris et al. 1999"),
+    ("hamstrings", "right_hip.z", 0.040, 0.080, "Nemeth & Ohlsen 1985"),
+    ("iliopsoas", "right_hip.z", 0.020, 0.050, "Dostal & Andrews 1981; Blemker & Delp 2005"),
+    ("biceps", "right_elbow", 0.010, 0.040, "Murray et al. 1995 (elbow extended)"),
+    ("triceps", "right_elbow", 0.015, 0.030, "Murray et al. 1995"),
+]
+
+
+@pytest.mark.parametrize("group,dof,lo,hi,source", RANGES)
+def test_moment_arm_magnitudes_in_published_ranges(character, layer, rest_frames, group, dof, lo, hi, source):
+    G, _ = layer.moment_arms(*rest_frames)
+    k = character.spec.dof_names.index(dof)
+    idx = [character.muscle_names.index(m) for m in character.resolve(group, "right")]
+    mean_abs = float(np.abs(G[k, idx]).mean())
+    assert lo * STATURE_SCALE <= mean_abs <= hi * STATURE_SCALE, f"{group} {dof}: {mean_abs:.4f} m ({source})"
