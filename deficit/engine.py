@@ -14,7 +14,7 @@ from ._quiet import import_pybullet, quiet_c_stdout
 pybullet = import_pybullet()
 from pybullet_utils.bullet_client import BulletClient  # noqa: E402
 
-from .fatigue import FirstOrderActivation, ThreeCCrActivation
+from .fatigue import FirstOrderActivation, InstantActivation, ThreeCCrActivation
 from .model import Character
 from .model.humanoid import DEFAULT_SOLVER_ITERATIONS, DEFAULT_TIMESTEP_S, load_humanoid, make_world
 from .model.kinematics import link_frames_from_pybullet
@@ -24,7 +24,8 @@ from .model.state import StateIO
 class MuscleSim:
     def __init__(self, character: Character, timestep_s: float = DEFAULT_TIMESTEP_S,
                  solver_iterations: int = DEFAULT_SOLVER_ITERATIONS, fatigue: bool = False,
-                 keep_passive: bool = False, client: BulletClient | None = None):
+                 keep_passive: bool = False, client: BulletClient | None = None,
+                 activation_dynamics: str = "first_order"):
         self.character = character
         with quiet_c_stdout():
             self.p = client or BulletClient(pybullet.DIRECT)
@@ -35,7 +36,14 @@ class MuscleSim:
         self.io = StateIO(self.p, self.body, self.spec)
         self.muscles = character.muscle_layer(keep_passive=keep_passive)
         M = self.muscles.M
-        self.activation = ThreeCCrActivation(M) if fatigue else FirstOrderActivation(M)
+        if fatigue:
+            self.activation = ThreeCCrActivation(M)
+        elif activation_dynamics == "first_order":
+            self.activation = FirstOrderActivation(M)
+        elif activation_dynamics == "none":
+            self.activation = InstantActivation(M)
+        else:
+            raise ValueError(f"activation_dynamics must be first_order or none, got {activation_dynamics!r}")
         self.links = list(range(len(self.spec.joints)))
         self.last_torque = np.zeros(self.io.ndof)
         self.last_state = None
@@ -62,11 +70,15 @@ class MuscleSim:
         pos, rot = self.link_frames()
         self.muscles.step(pos, rot, self.activation.a, 0.0)  # initialise l̄ history
 
+    def link_pos_quat(self):
+        states = self.p.getLinkStates(self.body, self.links, computeForwardKinematics=1)
+        return np.array([s[4] for s in states]), np.array([s[5] for s in states])
+
     def step(self, excitation: np.ndarray) -> np.ndarray:
         """One physics step with the given excitation (desired activation) per muscle; returns torques."""
-        pos, rot = self.link_frames()
+        pos, quat = self.link_pos_quat()
         a = self.activation.step(excitation, self.timestep_s)
-        tau, st = self.muscles.step(pos, rot, a, self.timestep_s)
+        tau, st = self.muscles.step_fast(pos, quat, a, self.timestep_s)
         self.io.apply_torques(tau)
         self.p.stepSimulation()
         self.time_s += self.timestep_s

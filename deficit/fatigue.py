@@ -14,6 +14,24 @@ TAU_ACT_S = 0.010  # activation time constant (Thelen 2003)
 TAU_DEACT_S = 0.040  # deactivation time constant (Thelen 2003)
 
 
+class InstantActivation:
+    """No activation dynamics: activation = excitation (as in MASS)."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self.a = np.zeros(n)
+
+    def reset(self, a0: np.ndarray | float = 0.0) -> None:
+        self.a = np.zeros(self.n) + a0
+
+    def excitation_for(self, a_target: np.ndarray, dt_s: float) -> np.ndarray:
+        return np.clip(a_target, 0.0, 1.0)
+
+    def step(self, u: np.ndarray, dt_s: float) -> np.ndarray:
+        self.a = np.clip(u, 0.0, 1.0)
+        return self.a
+
+
 class FirstOrderActivation:
     """da/dt = (u - a) / tau(u, a), tau = tau_act (0.5 + 1.5 a) if u > a else tau_deact / (0.5 + 1.5 a)."""
 
@@ -24,6 +42,14 @@ class FirstOrderActivation:
 
     def reset(self, a0: np.ndarray | float = 0.0) -> None:
         self.a = np.full(self.n, 0.0) + a0
+
+    def excitation_for(self, a_target: np.ndarray, dt_s: float) -> np.ndarray:
+        """Excitation in [0, 1] that brings the activation as close to a_target as one step allows."""
+        a = self.a
+        s = 0.5 + 1.5 * a
+        tau = np.where(a_target > a, self.tau_act_s * s, self.tau_deact_s / s)
+        e = np.exp(-dt_s / tau)
+        return np.clip((a_target - a * e) / (1.0 - e), 0.0, 1.0)
 
     def step(self, u: np.ndarray, dt_s: float) -> np.ndarray:
         u = np.clip(u, 0.0, 1.0)
@@ -70,6 +96,10 @@ class ThreeCCrActivation:
         lb = np.maximum(0.0, K * a - dt_s * p.LR * a)
         ub = np.minimum(1.0, K * a + dt_s * p.LD * self.MR)
         return lb, ub
+
+    def excitation_for(self, a_target: np.ndarray, dt_s: float) -> np.ndarray:
+        """3CC-r takes the desired activation itself and clips it (eq. 36)."""
+        return np.clip(a_target, 0.0, 1.0)
 
     def step(self, a_desired: np.ndarray, dt_s: float) -> np.ndarray:
         p, a = self.p, self.MA

@@ -197,6 +197,21 @@ class MuscleLayer:
         self.rest_length_m = self.lengths(rest_pos, rest_rot)
         self._inv_rest = 1.0 / self.rest_length_m
         self._prev_lbar: np.ndarray | None = None
+        # arrays for the compiled kernel (deficit/_kernels.py)
+        jd, k = [], 0
+        for j in self.joints:
+            jd.append(k)
+            k += j.ndof
+        self._k_joint_dof = np.array(jd, dtype=np.int64)
+        self._k_joint_sph = np.array([j.kind == "spherical" for j in self.joints])
+        self._k_rev_axis = np.array([j.axis if j.kind == "revolute" else np.zeros(3) for j in self.joints], dtype=float)
+        self._k_sub = self.sub.astype(np.bool_)
+        self._k_pt_link = self.pt_link.astype(np.int64)
+        self._k_pt_anchor = self.pt_anchor.astype(np.int64)
+        self._k_seg = (self.seg_from.astype(np.int64), self.seg_to.astype(np.int64), self.seg_muscle.astype(np.int64))
+        self._k_joint_link = self.joint_link.astype(np.int64)
+        self._k_pt_local = np.ascontiguousarray(self.pt_local, dtype=float)
+        self._k_pt_w = np.ascontiguousarray(self.pt_w, dtype=float)
 
     # ------------------------------------------------------------------ geometry
     def _stack(self, link_pos: np.ndarray, link_rot: np.ndarray) -> np.ndarray:
@@ -285,6 +300,23 @@ class MuscleLayer:
         st.force_n = f
         tau = self.torques_from_forces(unit, f, link_pos, link_rot)
         return tau, st
+
+    def step_fast(self, link_pos: np.ndarray, link_quat: np.ndarray, activation: np.ndarray, dt_s: float):
+        """`step` from link quaternions, compiled: same numbers as the numpy reference."""
+        from ._kernels import muscle_step
+
+        has_prev = self._prev_lbar is not None
+        prev = self._prev_lbar if has_prev else self._inv_rest
+        sf, st_, sm = self._k_seg
+        tau, lbar, lbar_dot, force, cap, pas, length = muscle_step(
+            np.ascontiguousarray(link_pos, dtype=float), np.ascontiguousarray(link_quat, dtype=float),
+            np.ascontiguousarray(activation, dtype=float), prev, has_prev, float(dt_s),
+            self._k_pt_link, self._k_pt_local, self._k_pt_anchor, self._k_pt_w, self.A, sf, st_, sm,
+            self.f0, self.strength, self.l_tnorm, self._inv_mtnorm, self._inv_rest, self.keep_passive,
+            self.force_velocity_on, self._k_joint_link, self._k_joint_dof, self._k_joint_sph, self._k_rev_axis,
+            self._k_sub, self.ndof)
+        self._prev_lbar = lbar
+        return tau, MuscleState(length, lbar, lbar_dot, force, cap, pas)
 
     def torques_from_forces(self, unit, force_n, link_pos, link_rot) -> np.ndarray:
         """Joint torques (ndof,) of muscle tensions force_n (M,) along the current path."""

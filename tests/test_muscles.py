@@ -177,3 +177,26 @@ def test_moment_arm_magnitudes_in_published_ranges(character, layer, rest_frames
     idx = [character.muscle_names.index(m) for m in character.resolve(group, "right")]
     mean_abs = float(np.abs(G[k, idx]).mean())
     assert lo * STATURE_SCALE <= mean_abs <= hi * STATURE_SCALE, f"{group} {dof}: {mean_abs:.4f} m ({source})"
+
+
+def test_compiled_kernel_matches_numpy_reference(character):
+    """The numba fast path gives the same torques, lengths and forces as the numpy reference."""
+    from deficit.model.kinematics import axis_angle_to_quat, forward_kinematics
+
+    ref, fast = character.muscle_layer(), character.muscle_layer()
+    rng = np.random.default_rng(4)
+    spec = character.spec
+    base_quat = axis_angle_to_quat(rng.normal(size=3), 0.3)
+    a = rng.uniform(0, 1, ref.M)
+    for k in range(3):  # several steps: the l̄ history (force-velocity) must match too
+        q = random_pose(spec, rng)
+        pos, rot = forward_kinematics(spec, np.array([0.2, 0.9, 0.1]), base_quat, q)
+        # link quaternions from the rotation matrices
+        from scipy.spatial.transform import Rotation
+
+        quat = Rotation.from_matrix(rot).as_quat()  # (x, y, z, w)
+        t1, s1 = ref.step(pos, rot, a, 1 / 240)
+        t2, s2 = fast.step_fast(pos, quat, a, 1 / 240)
+        assert np.allclose(s1.length_m, s2.length_m, atol=1e-12)
+        assert np.allclose(s1.force_n, s2.force_n, rtol=1e-9, atol=1e-9)
+        assert np.allclose(t1, t2, rtol=1e-9, atol=1e-8), np.abs(t1 - t2).max()

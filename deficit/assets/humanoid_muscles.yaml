@@ -195,13 +195,13 @@ muscles:
   - {name: gluteus_maximus_inferior, groups: [gluteus_maximus, hip_extensors], f0_n: 370.52, source: "Table 4.1",
      path: [coccyx, {at: ischial_tuberosity, offset: [-0.025, 0.000, 0.030]}, {at: gluteal_tuberosity, offset: [0.0, -0.030, 0.0]}]}
   - {name: gluteus_medius_anterior, groups: [gluteus_medius, hip_abductors], f0_n: 549.90, source: "Table 4.1",
-     path: [iliac_crest_anterior, gt_anterior]}
+     path: [{at: iliac_crest_anterior, offset: [0.025, -0.010, -0.005]}, {at: greater_trochanter, offset: [-0.005, 0.0, 0.0]}]}
   - {name: gluteus_medius_middle, groups: [gluteus_medius, hip_abductors], f0_n: 549.90, source: "Table 4.1",
      path: [iliac_crest_middle, greater_trochanter]}
   - {name: gluteus_medius_posterior, groups: [gluteus_medius, hip_abductors], f0_n: 549.90, source: "Table 4.1",
      path: [iliac_crest_posterior, gt_posterior]}
   - {name: gluteus_minimus_anterior, groups: [gluteus_minimus, hip_abductors], f0_n: 190.0, source: "Delp et al. 1990 (gmin1-2)",
-     path: [{at: asis, offset: [-0.015, 0.000, 0.000]}, {at: gt_anterior, offset: [0.005, 0.000, 0.000]}]}
+     path: [{at: asis, offset: [0.000, -0.015, -0.010]}, {at: greater_trochanter, offset: [0.005, 0.000, 0.000]}]}
   - {name: gluteus_minimus_posterior, groups: [gluteus_minimus, hip_abductors], f0_n: 215.0, source: "Delp et al. 1990 (gmin3)",
      path: [{at: iliac_crest_middle, offset: [-0.020, -0.040, -0.015]}, {at: greater_trochanter, offset: [-0.010, 0.005, 0.0]}]}
   - {name: psoas_major_superior, groups: [iliopsoas, psoas_major, hip_flexors], f0_n: 239.85, source: "Table 4.1",

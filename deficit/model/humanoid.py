@@ -27,6 +27,7 @@ DEFAULT_TIMESTEP_S = 1.0 / 240.0  # DeepMimic's simulation rate
 DEFAULT_SOLVER_ITERATIONS = 10  # as DeepMimic sets; PyBullet's default 50 halves speed
 
 URDF_RELPATH = "humanoid/humanoid.urdf"
+LINK_FRICTION = 0.9  # lateral friction of every humanoid link, as DeepMimic sets it
 
 
 def pybullet_data_path() -> str:
@@ -192,6 +193,10 @@ def load_humanoid(p, base_pos=(0.0, 0.889540, 0.0), base_quat=(0, 0, 0, 1)) -> i
         useFixedBase=False, flags=flags,
     )
     p.changeDynamics(body, -1, linearDamping=0, angularDamping=0)
+    for link in range(-1, p.getNumJoints(body)):
+        # DeepMimic sets 0.9 on every link (URDF default 0.5); its walk policy needs it (measured:
+        # with 0.5 it falls in 4 of 5 seeds within 10 s, with 0.9 it walks 5 of 5)
+        p.changeDynamics(body, link, lateralFriction=LINK_FRICTION)
     disable_motors(p, body)
     return body
 

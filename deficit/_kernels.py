@@ -1,0 +1,180 @@
+"""Compiled (numba) kernels of the muscle layer's per-step evaluation.
+
+They compute exactly what the numpy reference in deficit/muscles.py computes (tests compare them)
+in one pass without temporaries: link rotations from quaternions, LBS anchors, segment directions,
+Hill-type forces, and the joint torques of the segment forces.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+KPE = 4.0
+E0 = 0.6
+FV_VMAX = 10.0
+
+
+@njit(cache=True, fastmath=False)
+def quats_to_rot(quat):
+    n = quat.shape[0]
+    R = np.empty((n, 3, 3))
+    for i in range(n):
+        x, y, z, w = quat[i, 0], quat[i, 1], quat[i, 2], quat[i, 3]
+        nn = x * x + y * y + z * z + w * w
+        s = 2.0 / nn if nn > 0 else 0.0
+        xx, yy, zz = x * x * s, y * y * s, z * z * s
+        xy, xz, yz = x * y * s, x * z * s, y * z * s
+        wx, wy, wz = w * x * s, w * y * s, w * z * s
+        R[i, 0, 0] = 1 - (yy + zz)
+        R[i, 0, 1] = xy - wz
+        R[i, 0, 2] = xz + wy
+        R[i, 1, 0] = xy + wz
+        R[i, 1, 1] = 1 - (xx + zz)
+        R[i, 1, 2] = yz - wx
+        R[i, 2, 0] = xz - wy
+        R[i, 2, 1] = yz + wx
+        R[i, 2, 2] = 1 - (xx + yy)
+    return R
+
+
+@njit(cache=True)
+def _points(link_pos, R, pt_link, pt_local):
+    P = pt_link.shape[0]
+    q = np.empty((P, 3))
+    for p in range(P):
+        b = pt_link[p]
+        for i in range(3):
+            q[p, i] = link_pos[b, i] + R[b, i, 0] * pt_local[p, 0] + R[b, i, 1] * pt_local[p, 1] + R[b, i, 2] * pt_local[p, 2]
+    return q
+
+
+@njit(cache=True)
+def _anchors(q, pt_anchor, pt_w, n_anchor):
+    A = np.zeros((n_anchor, 3))
+    for p in range(q.shape[0]):
+        a = pt_anchor[p]
+        w = pt_w[p]
+        A[a, 0] += w * q[p, 0]
+        A[a, 1] += w * q[p, 1]
+        A[a, 2] += w * q[p, 2]
+    return A
+
+
+@njit(cache=True)
+def _segments(A, seg_from, seg_to, seg_muscle, n_muscle):
+    S = seg_from.shape[0]
+    u = np.empty((S, 3))
+    length = np.zeros(n_muscle)
+    for s in range(S):
+        dx = A[seg_to[s], 0] - A[seg_from[s], 0]
+        dy = A[seg_to[s], 1] - A[seg_from[s], 1]
+        dz = A[seg_to[s], 2] - A[seg_from[s], 2]
+        L = np.sqrt(dx * dx + dy * dy + dz * dz)
+        u[s, 0] = dx / L
+        u[s, 1] = dy / L
+        u[s, 2] = dz / L
+        length[seg_muscle[s]] += L
+    return u, length
+
+
+@njit(cache=True)
+def _joint_torques(q, link_pos, R, seg_force, u, seg_from, seg_to, pt_anchor, pt_w, pt_link,
+                   n_anchor, n_link, joint_link, joint_dof, joint_sph, rev_axis, sub, ndof):
+    """Generalized joint torques of segment tensions seg_force (S,) along unit directions u."""
+    F = np.zeros((n_anchor, 3))
+    for s in range(seg_from.shape[0]):
+        f = seg_force[s]
+        for i in range(3):
+            F[seg_from[s], i] += f * u[s, i]
+            F[seg_to[s], i] -= f * u[s, i]
+    fb = np.zeros((n_link, 3))
+    mo = np.zeros((n_link, 3))
+    for p in range(q.shape[0]):
+        a = pt_anchor[p]
+        w = pt_w[p]
+        b = pt_link[p]
+        fx, fy, fz = w * F[a, 0], w * F[a, 1], w * F[a, 2]
+        fb[b, 0] += fx
+        fb[b, 1] += fy
+        fb[b, 2] += fz
+        mo[b, 0] += q[p, 1] * fz - q[p, 2] * fy
+        mo[b, 1] += q[p, 2] * fx - q[p, 0] * fz
+        mo[b, 2] += q[p, 0] * fy - q[p, 1] * fx
+    tau = np.zeros(ndof)
+    for j in range(joint_link.shape[0]):
+        sm0 = sm1 = sm2 = 0.0
+        sf0 = sf1 = sf2 = 0.0
+        for b in range(n_link):
+            if sub[j, b]:
+                sm0 += mo[b, 0]
+                sm1 += mo[b, 1]
+                sm2 += mo[b, 2]
+                sf0 += fb[b, 0]
+                sf1 += fb[b, 1]
+                sf2 += fb[b, 2]
+        c = link_pos[joint_link[j]]
+        t0 = sm0 - (c[1] * sf2 - c[2] * sf1)
+        t1 = sm1 - (c[2] * sf0 - c[0] * sf2)
+        t2 = sm2 - (c[0] * sf1 - c[1] * sf0)
+        Rc = R[joint_link[j]]
+        l0 = Rc[0, 0] * t0 + Rc[1, 0] * t1 + Rc[2, 0] * t2
+        l1 = Rc[0, 1] * t0 + Rc[1, 1] * t1 + Rc[2, 1] * t2
+        l2 = Rc[0, 2] * t0 + Rc[1, 2] * t1 + Rc[2, 2] * t2
+        k = joint_dof[j]
+        if joint_sph[j]:
+            tau[k] = l0
+            tau[k + 1] = l1
+            tau[k + 2] = l2
+        else:
+            tau[k] = rev_axis[j, 0] * l0 + rev_axis[j, 1] * l1 + rev_axis[j, 2] * l2
+    return tau
+
+
+@njit(cache=True)
+def _fv(v):
+    if v < -FV_VMAX:
+        v = -FV_VMAX
+    if v > 0.0:
+        return 1.5 + 0.5 * (-FV_VMAX + v) / (37.8 * v + FV_VMAX)
+    return (-FV_VMAX - v) / (-FV_VMAX + 5.0 * v)
+
+
+@njit(cache=True)
+def muscle_step(link_pos, link_quat, activation, prev_lbar, has_prev, dt,
+                pt_link, pt_local, pt_anchor, pt_w, n_anchor, seg_from, seg_to, seg_muscle,
+                f0, strength, l_tnorm, inv_mtnorm, inv_rest, keep_passive, fv_on,
+                joint_link, joint_dof, joint_sph, rev_axis, sub, ndof):
+    """One evaluation of every muscle; returns (tau, lbar, lbar_dot, force, capacity, passive, R)."""
+    R = quats_to_rot(link_quat)
+    q = _points(link_pos, R, pt_link, pt_local)
+    A = _anchors(q, pt_anchor, pt_w, n_anchor)
+    M = f0.shape[0]
+    u, length = _segments(A, seg_from, seg_to, seg_muscle, M)
+    lbar = np.empty(M)
+    lbar_dot = np.zeros(M)
+    force = np.empty(M)
+    cap = np.empty(M)
+    pas = np.empty(M)
+    pe_norm = 1.0 / (np.exp(KPE) - 1.0)
+    for m in range(M):
+        lb = (length[m] * inv_rest[m] - l_tnorm[m]) * inv_mtnorm[m]
+        lbar[m] = lb
+        if has_prev and dt > 0:
+            lbar_dot[m] = (lb - prev_lbar[m]) / dt
+        d = lb - 1.0
+        fs = f0[m] * strength[m]
+        c = fs * np.exp(-2.0 * d * d)
+        if fv_on:
+            c *= _fv(lbar_dot[m])
+        x = d if d > 0.0 else 0.0
+        pe = (np.exp(x * (KPE / E0)) - 1.0) * pe_norm
+        pas[m] = (f0[m] if keep_passive else fs) * pe
+        cap[m] = c
+        force[m] = activation[m] * c + pas[m]
+    S = seg_from.shape[0]
+    seg_force = np.empty(S)
+    for s in range(S):
+        seg_force[s] = force[seg_muscle[s]]
+    tau = _joint_torques(q, link_pos, R, seg_force, u, seg_from, seg_to, pt_anchor, pt_w, pt_link,
+                         n_anchor, link_pos.shape[0], joint_link, joint_dof, joint_sph, rev_axis, sub, ndof)
+    return tau, lbar, lbar_dot, force, cap, pas, length

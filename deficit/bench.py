@@ -1,0 +1,81 @@
+"""`make bench`: cost of the muscle layer against the bare physics step (issue 2 §6), and the
+episode throughput of the sweep engine when it is available (issue 5).
+
+Prints medians of several runs; `--json` for machine-readable output.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+
+
+def _standing_sim(character, muscles: bool):
+    from .engine import MuscleSim
+    from .model.kinematics import rest_pose
+
+    sim = MuscleSim(character)
+    sim.reset([0, 0.889, 0], [0, 0, 0, 1], rest_pose(character.spec))
+    return sim
+
+
+def bench_muscle_step(repeats: int = 7, steps: int = 480) -> dict:
+    """Median µs per 240 Hz step: bare stepSimulation vs. muscle layer + stepSimulation.
+
+    Both runs start from the same standing pose and apply the same kind of load: the bare run
+    applies zero torques through the same one-call API, the muscle run evaluates lengths, Hill
+    forces and torques of every muscle at 10% activation every step.
+    """
+    from .model import load_character
+
+    ch = load_character("humanoid")
+    bare, full = [], []
+    for _ in range(repeats):
+        sim = _standing_sim(ch, muscles=False)
+        zero = np.zeros(sim.io.ndof)
+        t = time.perf_counter()
+        for _ in range(steps):
+            sim.io.apply_torques(zero)
+            sim.p.stepSimulation()
+        bare.append((time.perf_counter() - t) / steps * 1e6)
+        sim.close()
+        sim = _standing_sim(ch, muscles=True)
+        u = np.full(sim.muscles.M, 0.1)
+        t = time.perf_counter()
+        for _ in range(steps):
+            sim.step(u)
+        full.append((time.perf_counter() - t) / steps * 1e6)
+        sim.close()
+    b, f = statistics.median(bare), statistics.median(full)
+    return {"muscles": len(ch.muscle_names), "bare_step_us": round(b, 1), "muscle_step_us": round(f, 1),
+            "ratio": round(f / b, 2), "target_ratio": 2.0, "repeats": repeats, "steps": steps}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m deficit.bench", description=__doc__)
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--repeats", type=int, default=7)
+    args = ap.parse_args(argv)
+    out = {"muscle_step": bench_muscle_step(args.repeats)}
+    try:
+        from .bench_sweep import bench_sweep  # issue 5: episodes per minute, 1 vs 2 workers
+    except ImportError:
+        bench_sweep = None
+    if bench_sweep is not None:
+        out["sweep"] = bench_sweep()
+    if args.json:
+        print(json.dumps(out, indent=1))
+        return
+    m = out["muscle_step"]
+    print(f"muscle layer ({m['muscles']} muscles) + stepSimulation: {m['muscle_step_us']:.1f} us/step")
+    print(f"bare stepSimulation:                     {m['bare_step_us']:.1f} us/step")
+    print(f"ratio: {m['ratio']:.2f} (target <= {m['target_ratio']})   [median of {m['repeats']} x {m['steps']} steps, 240 Hz]")
+    if "sweep" in out:
+        print(json.dumps(out["sweep"], indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,201 @@
+"""Policies: a trajectory layer (desired torques) + a muscle coordinator (activations), as a file.
+
+Checkpoint format (a `torch.save` dict) — Version History
+    1  format_version, created, character {id, muscle_sha256}, motion {id, clip_sha256},
+       rates {control_hz, sim_hz, coordinator_hz}, trajectory_layer {kind, config},
+       coordinator {kind, config, state_dict (network only)}, training {...}, versions {...}.
+
+`load_policy(path, motion, character)` rebuilds a `Policy`; a checkpoint made for another character
+(muscle-set hash) or another clip (clip hash) is refused with a message saying which.
+"""
+from __future__ import annotations
+
+import hashlib
+import platform
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..model import Character, asset_path
+
+FORMAT_VERSION = 1
+BUILTIN_MOTIONS = ("walk", "balance", "jumping_jack")
+
+
+class PolicyError(ValueError):
+    """A checkpoint cannot be used (wrong character, clip, format)."""
+
+
+@dataclass
+class Policy:
+    layer: Any
+    coordinator: Any
+    motion_id: str
+    clip_sha256: str
+    loop: bool
+    cycle_s: float
+    clip_duration_s: float
+    coordinator_every: int = 2  # 240 Hz / 2 = 120 Hz activation updates
+    meta: dict = field(default_factory=dict)
+
+    def phase(self, t_s: float) -> float:
+        if self.loop:
+            return (t_s / self.cycle_s) % 1.0
+        return min(max(t_s / max(self.clip_duration_s, 1e-9), 0.0), 1.0)
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def motion_source(motion: str) -> tuple[str, str]:
+    """(motion id, path of the file that defines it) for a built-in name or a path."""
+    if motion == "walk":
+        from ..motion.deepmimic import deepmimic_motion_path
+
+        return "walk", deepmimic_motion_path("walk")
+    if motion in BUILTIN_MOTIONS:
+        from ..motion.clips import builtin_path
+
+        return motion, str(builtin_path(motion))
+    p = Path(motion)
+    if not p.exists():
+        raise FileNotFoundError(f"motion {motion!r}: not a built-in clip ({', '.join(BUILTIN_MOTIONS)}) "
+                                f"and no such file")
+    return p.stem, str(p)
+
+
+def make_layer(kind: str, motion: str, config: dict):
+    if kind == "deepmimic_walk":
+        from .deepmimic import DeepMimicWalkLayer
+
+        return DeepMimicWalkLayer(**config)
+    if kind == "tracking":
+        from ..motion.clips import load_motion
+        from .tracking import TrackingLayer
+
+        return TrackingLayer(load_motion(motion), **config)
+    raise PolicyError(f"unknown trajectory layer kind {kind!r} (expected deepmimic_walk or tracking)")
+
+
+def make_coordinator(kind: str, character: Character, config: dict, state_dict=None):
+    from .coordinator import StaticOptimization
+
+    ndof, M = len(character.spec.dof_names), len(character.muscle_names)
+    if kind == "static_optimization":
+        cfg = {k: v for k, v in config.items() if k != "kind"}
+        return StaticOptimization(ndof, M, **cfg)
+    if kind == "network":
+        from .network import NetworkCoordinator
+
+        return NetworkCoordinator.from_config(character, config, state_dict)
+    raise PolicyError(f"unknown coordinator kind {kind!r} (expected network or static_optimization)")
+
+
+def default_policy(motion: str, character: Character, coordinator: str | None = None) -> Policy:
+    """The built-in policy of a motion: DeepMimic walk layer, or the tracking layer for other clips."""
+    mid, src = motion_source(motion)
+    kind = "deepmimic_walk" if mid == "walk" else "tracking"
+    layer = make_layer(kind, motion, {})
+    coord_kind = coordinator or "static_optimization"
+    coord = make_coordinator(coord_kind, character, {})
+    return _assemble(layer, coord, mid, sha256_file(src), {"trajectory_layer": {"kind": kind, "config": {}}})
+
+
+def _assemble(layer, coord, mid, clip_sha, meta) -> Policy:
+    ref = layer.reference
+    loop = bool(getattr(ref, "loop", False)) and mid == "walk"
+    return Policy(layer=layer, coordinator=coord, motion_id=mid, clip_sha256=clip_sha, loop=loop,
+                  cycle_s=float(ref.duration_s), clip_duration_s=float(ref.duration_s), meta=meta)
+
+
+def save_policy(path: str | Path, policy: Policy, character: Character, training: dict | None = None) -> Path:
+    import torch
+
+    coord = policy.coordinator
+    ck = {
+        "format_version": FORMAT_VERSION,
+        "character": {"id": character.name, "muscle_sha256": character.muscles.sha256},
+        "motion": {"id": policy.motion_id, "clip_sha256": policy.clip_sha256},
+        "rates": {"control_hz": float(getattr(policy.layer, "control_hz", 30.0)), "sim_hz": 240.0,
+                  "coordinator_hz": 240.0 / policy.coordinator_every},
+        "trajectory_layer": policy.meta.get("trajectory_layer", {"kind": "unknown", "config": {}}),
+        "coordinator": {"kind": coord.kind, "config": coord.config(),
+                        "state_dict": coord.state_dict() if hasattr(coord, "state_dict") else None},
+        "training": training or {},
+        "versions": _versions(),
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name("." + path.name + ".tmp")
+    torch.save(ck, tmp)
+    tmp.replace(path)
+    return path
+
+
+def _versions() -> dict:
+    import pybullet  # noqa: F401
+    import torch
+
+    from .. import __version__
+
+    return {"deficit": __version__, "torch": torch.__version__, "numpy": np.__version__,
+            "python": platform.python_version()}
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    import torch
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: policy checkpoint not found")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001
+        raise PolicyError(f"{path}: not a deficit policy checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(ck, dict) or "format_version" not in ck:
+        raise PolicyError(f"{path}: not a deficit policy checkpoint (no format_version)")
+    if ck["format_version"] > FORMAT_VERSION:
+        raise PolicyError(f"{path}: format_version {ck['format_version']} is newer than this deficit ({FORMAT_VERSION})")
+    return ck
+
+
+def builtin_policy_path(motion: str) -> Path:
+    return asset_path(f"policies/{motion}.pt")
+
+
+def load_policy(path: str | None, motion: str, character: Character, options: dict | None = None) -> Policy:
+    """The policy for an episode: `path`, else the motion's shipped checkpoint, else the default."""
+    options = options or {}
+    if path is None:
+        mid, _ = motion_source(motion)
+        cand = builtin_policy_path(mid)
+        if mid in BUILTIN_MOTIONS and cand.exists() and options.get("coordinator") != "static_optimization":
+            path = str(cand)
+        else:
+            return default_policy(motion, character, options.get("coordinator"))
+    ck = read_checkpoint(path)
+    chc = ck["character"]
+    if chc["id"] != character.name or chc["muscle_sha256"] != character.muscles.sha256:
+        raise PolicyError(f"{path}: made for character {chc['id']!r} (muscle set {chc['muscle_sha256'][:12]}), "
+                          f"not {character.name!r} (muscle set {character.muscles.sha256[:12]})")
+    mid, src = motion_source(motion)
+    clip_sha = sha256_file(src)
+    if ck["motion"]["clip_sha256"] != clip_sha:
+        raise PolicyError(f"{path}: made for clip {ck['motion']['id']!r} (sha256 {ck['motion']['clip_sha256'][:12]}), "
+                          f"not {motion!r} (sha256 {clip_sha[:12]})")
+    tl = ck["trajectory_layer"]
+    layer = make_layer(tl["kind"], motion, tl.get("config", {}))
+    co = ck["coordinator"]
+    kind = options.get("coordinator") or co["kind"]
+    coord = make_coordinator(kind, character, co.get("config", {}) if kind == co["kind"] else {},
+                             co.get("state_dict") if kind == co["kind"] else None)
+    pol = _assemble(layer, coord, mid, clip_sha, {"trajectory_layer": tl, "checkpoint": str(path)})
+    pol.coordinator_every = max(1, int(round(ck["rates"]["sim_hz"] / ck["rates"]["coordinator_hz"])))
+    return pol

@@ -1,0 +1,225 @@
+"""One episode: a motion clip, a policy (trajectory layer + muscle coordinator), a strength profile.
+
+    run_episode(config) -> EpisodeResult
+
+Per 240 Hz physics step: the trajectory layer gives desired joint torques; every
+`coordinator_every` steps the coordinator turns them into target activations using the current
+moment arms and force capacities (which carry the strength scales); activation dynamics and the
+Hill-type muscles produce the torques that PyBullet integrates. The recorder checks, at the
+recording rate (30 Hz, the clips' frame rate), survival (no body but the feet on the ground,
+pelvis above `fall_height_m`, finite state) and achievement (end effectors relative to the pelvis
+within `ee_tolerance_m` of the reference, pelvis within `pelvis_tolerance_m`).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from .engine import MuscleSim
+from .model import load_character
+from .model.kinematics import forward_kinematics, quat_to_matrix
+from .results import EpisodeConfig, EpisodeResult, EpisodeTraces, group_activation_from_traces
+
+RECORD_HZ = 30.0  # traces and survival frames at the clips' frame rate
+DEFAULT_FALL_HEIGHT_M = 0.55  # pelvis height below which the character has fallen (standing: 0.88 m)
+DEFAULT_WALK_DURATION_S = 20.0
+MAX_SPEED_MPS = 50.0  # faster than this = the simulation diverged
+FOOT_LINKS = ("right_ankle", "left_ankle")
+END_EFFECTORS = ("right_wrist", "left_wrist", "right_ankle", "left_ankle", "neck")
+
+
+def _yaw(quat) -> float:
+    """Heading about +Y of a (x, y, z, w) orientation: angle of its +X axis in the ground plane."""
+    R = quat_to_matrix(np.asarray(quat, dtype=float))
+    fwd = R[:, 0]
+    return math.atan2(-fwd[2], fwd[0])
+
+
+def _rot_y(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _quat_angle(q1, q2) -> float:
+    d = abs(float(np.dot(q1, q2)))
+    return 2.0 * math.acos(min(1.0, d))
+
+
+class Recorder:
+    """Outcome measures against the reference, evaluated at RECORD_HZ."""
+
+    def __init__(self, sim: MuscleSim, layer, config: EpisodeConfig, loop: bool, cycle_s: float):
+        self.sim, self.layer, self.cfg = sim, layer, config
+        spec = sim.spec
+        self.ee_links = [spec.bodies[n].index for n in END_EFFECTORS]
+        self.foot_links = {spec.bodies[n].index for n in FOOT_LINKS}
+        self.link_names = {b.index: b.name for b in spec.bodies.values()}
+        self.loop, self.cycle_s = loop, cycle_s
+        self.anchor_cycle = -1
+        self.anchor = None
+        self.track_err: list[float] = []
+        self.ee_dev: list[float] = []
+        self.pelvis_dev: list[float] = []
+        self.fall_height_m = config.fall_height_m if config.fall_height_m is not None else DEFAULT_FALL_HEIGHT_M
+
+    def check_survival(self, state) -> str:
+        if not (np.all(np.isfinite(state.base_pos)) and np.all(np.isfinite(state.base_lin_vel))):
+            return "diverged"
+        if np.linalg.norm(state.base_lin_vel) > MAX_SPEED_MPS or np.linalg.norm(state.base_ang_vel) > 200.0:
+            return "diverged"
+        for link, _force in self.sim.contacts():
+            if link not in self.foot_links:
+                return f"body_contact:{self.link_names.get(link, 'base' if link == -1 else str(link))}"
+        if state.base_pos[1] < self.fall_height_m:
+            return "pelvis_low"
+        return ""
+
+    def measure(self, state, t_s: float) -> tuple[float, float]:
+        """Append tracking error, end-effector and pelvis deviation; return (ee_dev, pelvis_dev)."""
+        spec = self.sim.spec
+        ref_pos, ref_quat, ref_joints = self.layer.reference_pose(t_s)
+        ref_pos = np.asarray(ref_pos, dtype=float)
+        # joint tracking error
+        errs = []
+        for j, q in zip(spec.actuated_joints, state.joint_q):
+            r = ref_joints[j.name]
+            errs.append(_quat_angle(q, r) if j.kind == "spherical" else abs(float(q) - float(r)))
+        self.track_err.append(float(np.mean(errs)))
+        # end effectors relative to the pelvis, each in its own heading frame
+        link_pos, _ = self.sim.link_frames()
+        rq = [ref_joints[j.name] for j in spec.actuated_joints]
+        ref_links, _ = forward_kinematics(spec, ref_pos, np.asarray(ref_quat), rq)
+        Hc = _rot_y(-_yaw(state.base_quat))
+        Hr = _rot_y(-_yaw(ref_quat))
+        rel_c = (link_pos[self.ee_links] - state.base_pos) @ Hc.T
+        rel_r = (ref_links[self.ee_links] - ref_pos) @ Hr.T
+        ee = float(np.linalg.norm(rel_c - rel_r, axis=1).mean())
+        # pelvis: reference re-anchored on the character at the start of each cycle (looping clips)
+        cycle = int(t_s // self.cycle_s) if self.loop else 0
+        if cycle != self.anchor_cycle:
+            self.anchor_cycle = cycle
+            self.anchor = (state.base_pos.copy(), _yaw(state.base_quat), ref_pos.copy(), _yaw(ref_quat))
+        c_pos, c_yaw, r_pos, r_yaw = self.anchor
+        aligned = c_pos + _rot_y(c_yaw - r_yaw) @ (ref_pos - r_pos)
+        if not self.loop:
+            aligned = ref_pos
+        pelvis = float(np.linalg.norm(state.base_pos - aligned))
+        self.ee_dev.append(ee)
+        self.pelvis_dev.append(pelvis)
+        return ee, pelvis
+
+
+def build_policy(config: EpisodeConfig, character):
+    """(trajectory layer, coordinator, clip fps, loop, cycle_s, default duration) for the episode."""
+    from .control.policy import load_policy
+
+    return load_policy(config.policy, config.motion, character, config.options)
+
+
+def run_episode(config: EpisodeConfig, *, traces: bool = True) -> EpisodeResult:
+    """Simulate one episode and measure its outcome. Deterministic for a given config."""
+    wall0 = time.perf_counter()
+    character = load_character(config.model)
+    policy = build_policy(config, character)
+    layer, coordinator = policy.layer, policy.coordinator
+    sim = MuscleSim(character, fatigue=bool(config.options.get("fatigue", False)),
+                    keep_passive=config.keep_passive_force,
+                    activation_dynamics=str(config.options.get("activation_dynamics", "first_order")))
+    try:
+        return _run(config, character, sim, policy, layer, coordinator, traces, wall0)
+    finally:
+        sim.close()
+
+
+def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0) -> EpisodeResult:
+    rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(int(config.seed))))
+    sim.set_strength(character.strength_vector(config.strength))
+    layer.reset(sim.p, sim.body, sim.io, rng)
+    coordinator.reset()
+    sim.muscles.reset()
+    dt = sim.timestep_s
+    duration = config.duration_s
+    if duration is None:
+        duration = DEFAULT_WALK_DURATION_S if policy.loop else policy.clip_duration_s + config.hold_s
+    n_steps = int(round(duration / dt))
+    rec_every = max(1, int(round(1.0 / (RECORD_HZ * dt))))
+    coord_every = int(config.options.get("coordinator_every", policy.coordinator_every))
+    clip_frames = int(round(duration * RECORD_HZ))
+    success_frames = config.success_frames if config.success_frames is not None else clip_frames
+    recorder = Recorder(sim, layer, config, policy.loop, policy.cycle_s)
+
+    M = sim.muscles.M
+    a_target = np.zeros(M)
+    times, phases, acts = [], [], []
+    effort = 0.0
+    short_num, short_cnt = 0.0, 0
+    fall_reason, fall_time = "", math.nan
+    achieved_until = None
+    state = sim.io.read()
+    first = True
+    step = 0
+    for step in range(n_steps):
+        t = step * dt
+        tau_des = layer.desired_torques(sim.p, sim.body, sim.io, state, t)
+        if step % coord_every == 0:
+            pos, rot = sim.link_frames()
+            G, length = sim.muscles.moment_arms(pos, rot)
+            ms = sim.muscles.muscle_state(length, dt)
+            out = coordinator.solve(tau_des, G, ms.active_capacity_n, ms.passive_n)
+            a_target = out.activation
+            if first:  # start with the activations of the first solution: no start-up transient
+                sim.activation.reset(a_target)
+                first = False
+        u = sim.activation.excitation_for(a_target, dt)
+        tau = sim.step(u)
+        a = sim.activation.a
+        effort += float(a @ a) * dt
+        nd = float(np.linalg.norm(tau_des))
+        if nd > 1e-6:
+            short_num += (float(np.linalg.norm(tau_des - tau)) / nd) ** 2
+            short_cnt += 1
+        state = sim.io.read()
+        if (step + 1) % rec_every == 0:
+            t1 = (step + 1) * dt
+            reason = recorder.check_survival(state)
+            if reason:
+                fall_reason, fall_time = reason, t1
+                break
+            ee, pel = recorder.measure(state, t1)
+            if achieved_until is None and (ee > config.ee_tolerance_m or pel > config.pelvis_tolerance_m):
+                achieved_until = t1
+            if want_traces:
+                times.append(t1)
+                phases.append(layer.phase(t1) if hasattr(layer, "phase") else policy.phase(t1))
+                acts.append(a.astype(np.float32))
+    t_end = fall_time if fall_reason else n_steps * dt
+    survived_frames = int(math.floor(t_end * RECORD_HZ + 1e-6))
+    survived = not fall_reason
+    achieved = achieved_until is None and survived
+    if achieved_until is not None and not fall_reason:
+        fall_reason = "tracking_lost"
+        fall_time = achieved_until
+    ok_frames = survived_frames if achieved_until is None else int(math.floor(achieved_until * RECORD_HZ + 1e-6))
+    success = bool(min(survived_frames, ok_frames) >= success_frames)
+    tr = None
+    if want_traces:
+        tr = EpisodeTraces(time_s=np.asarray(times, dtype=float), phase=np.asarray(phases, dtype=float),
+                           activations=np.asarray(acts, dtype=np.float32).reshape(len(acts), M),
+                           muscle_names=list(sim.muscles.names))
+    groups_full = {g: character.resolve(g, "both") for g in character.groups}
+    res = EpisodeResult.for_config(
+        config,
+        survived_frames=survived_frames, clip_frames=clip_frames, survived=survived,
+        achieved=bool(achieved), success=success, fall_reason=fall_reason, fall_time_s=fall_time,
+        tracking_error_rad=float(np.mean(recorder.track_err)) if recorder.track_err else math.nan,
+        ee_deviation_m=float(np.mean(recorder.ee_dev)) if recorder.ee_dev else math.nan,
+        pelvis_deviation_m=float(np.mean(recorder.pelvis_dev)) if recorder.pelvis_dev else math.nan,
+        effort=effort, torque_shortfall=math.sqrt(short_num / short_cnt) if short_cnt else math.nan,
+        wall_time_s=time.perf_counter() - wall0, sim_time_s=(step + 1) * dt,
+    )
+    if tr is not None:
+        res.traces = tr
+        res.group_activation = group_activation_from_traces(tr, groups_full)
+    return res
