@@ -6,8 +6,16 @@ BIN := $(VENV)/bin
 
 install:
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install --upgrade pip >/dev/null
 	$(BIN)/pip install -e '.[test]'
+	@# headless Chromium for the report's browser test (Debian package; the test skips without it)
+	@if ! command -v chromium >/dev/null 2>&1; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
+	      || echo "chromium could not be installed: the browser test will skip"; \
+	  else echo "chromium not installed (needs root + apt-get): the browser test will skip"; fi; \
+	fi
+	@# compile the numba kernels once (cached beside the sources)
+	$(BIN)/python -c "import deficit._kernels as k, numpy as np; k.quats_to_rot(np.zeros((1,4)))"
 
 test:
 	$(BIN)/python -m pytest -q

@@ -178,3 +178,150 @@ def muscle_step(link_pos, link_quat, activation, prev_lbar, has_prev, dt,
     tau = _joint_torques(q, link_pos, R, seg_force, u, seg_from, seg_to, pt_anchor, pt_w, pt_link,
                          n_anchor, link_pos.shape[0], joint_link, joint_dof, joint_sph, rev_axis, sub, ndof)
     return tau, lbar, lbar_dot, force, cap, pas, length
+
+
+@njit(cache=True)
+def moment_arms(link_pos, link_quat, pt_link, pt_local, pt_anchor, pt_w, n_anchor, seg_from, seg_to,
+                seg_muscle, seg_start, seg_end, pt_start, pt_end, joint_link, joint_dof, joint_sph, rev_axis,
+                sub, ndof, n_muscle):
+    """G (ndof, M): generalized force per newton of tension of each muscle (= -dl/dq); and lengths."""
+    R = quats_to_rot(link_quat)
+    q = _points(link_pos, R, pt_link, pt_local)
+    A = _anchors(q, pt_anchor, pt_w, n_anchor)
+    u, length = _segments(A, seg_from, seg_to, seg_muscle, n_muscle)
+    n_link = link_pos.shape[0]
+    G = np.zeros((ndof, n_muscle))
+    F = np.zeros((n_anchor, 3))
+    fb = np.zeros((n_link, 3))
+    mo = np.zeros((n_link, 3))
+    for m in range(n_muscle):
+        for s in range(seg_start[m], seg_end[m]):
+            for i in range(3):
+                F[seg_from[s], i] = 0.0
+                F[seg_to[s], i] = 0.0
+        for s in range(seg_start[m], seg_end[m]):
+            for i in range(3):
+                F[seg_from[s], i] += u[s, i]
+                F[seg_to[s], i] -= u[s, i]
+        fb[:, :] = 0.0
+        mo[:, :] = 0.0
+        for p in range(pt_start[m], pt_end[m]):
+            a = pt_anchor[p]
+            w = pt_w[p]
+            b = pt_link[p]
+            fx, fy, fz = w * F[a, 0], w * F[a, 1], w * F[a, 2]
+            fb[b, 0] += fx
+            fb[b, 1] += fy
+            fb[b, 2] += fz
+            mo[b, 0] += q[p, 1] * fz - q[p, 2] * fy
+            mo[b, 1] += q[p, 2] * fx - q[p, 0] * fz
+            mo[b, 2] += q[p, 0] * fy - q[p, 1] * fx
+        for j in range(joint_link.shape[0]):
+            sm0 = sm1 = sm2 = 0.0
+            sf0 = sf1 = sf2 = 0.0
+            for b in range(n_link):
+                if sub[j, b]:
+                    sm0 += mo[b, 0]
+                    sm1 += mo[b, 1]
+                    sm2 += mo[b, 2]
+                    sf0 += fb[b, 0]
+                    sf1 += fb[b, 1]
+                    sf2 += fb[b, 2]
+            if sm0 == 0.0 and sm1 == 0.0 and sm2 == 0.0 and sf0 == 0.0 and sf1 == 0.0 and sf2 == 0.0:
+                continue
+            c = link_pos[joint_link[j]]
+            t0 = sm0 - (c[1] * sf2 - c[2] * sf1)
+            t1 = sm1 - (c[2] * sf0 - c[0] * sf2)
+            t2 = sm2 - (c[0] * sf1 - c[1] * sf0)
+            Rc = R[joint_link[j]]
+            l0 = Rc[0, 0] * t0 + Rc[1, 0] * t1 + Rc[2, 0] * t2
+            l1 = Rc[0, 1] * t0 + Rc[1, 1] * t1 + Rc[2, 1] * t2
+            l2 = Rc[0, 2] * t0 + Rc[1, 2] * t1 + Rc[2, 2] * t2
+            k = joint_dof[j]
+            if joint_sph[j]:
+                G[k, m] = l0
+                G[k + 1, m] = l1
+                G[k + 2, m] = l2
+            else:
+                G[k, m] = rev_axis[j, 0] * l0 + rev_axis[j, 1] * l1 + rev_axis[j, 2] * l2
+    return G, length
+
+
+@njit(cache=True)
+def bounded_ridge(A, b, eps, lo, hi, a0, tol, max_iter):
+    """min ½|A a - b|² + ½ eps |a|²  s.t. lo <= a <= hi, by projected Newton (Bertsekas 1982).
+
+    Newton directions on the free variables through the Woodbury identity (an n×n solve, n = rows of A).
+    Returns (a, iterations).
+    """
+    n, M = A.shape
+    a = np.minimum(np.maximum(a0, lo), hi)
+    r = A @ a - b
+    f = 0.5 * (r @ r) + 0.5 * eps * (a @ a)
+    hdiag = np.empty(M)
+    for j in range(M):
+        s = eps
+        for i in range(n):
+            s += A[i, j] * A[i, j]
+        hdiag[j] = s
+    bmax = 0.0
+    for i in range(n):
+        if abs(b[i]) > bmax:
+            bmax = abs(b[i])
+    it = 0
+    d = np.empty(M)
+    free = np.empty(M, dtype=np.bool_)
+    for it in range(1, max_iter + 1):
+        g = A.T @ r + eps * a
+        pgmax = 0.0
+        for j in range(M):
+            gj = g[j]
+            if a[j] <= lo[j]:
+                gj = min(gj, 0.0)
+            elif a[j] >= hi[j]:
+                gj = max(gj, 0.0)
+            if abs(gj) > pgmax:
+                pgmax = abs(gj)
+        if pgmax < tol * (1.0 + bmax):
+            break
+        delta = min(1e-3, pgmax)
+        nf = 0
+        for j in range(M):
+            act = ((a[j] <= lo[j] + delta) and g[j] > 0.0) or ((a[j] >= hi[j] - delta) and g[j] < 0.0)
+            free[j] = not act
+            if act:
+                d[j] = -g[j] / hdiag[j]
+            else:
+                nf += 1
+        if nf > 0:
+            idx = np.empty(nf, dtype=np.int64)
+            k = 0
+            for j in range(M):
+                if free[j]:
+                    idx[k] = j
+                    k += 1
+            Af = np.empty((n, nf))
+            gf = np.empty(nf)
+            for k in range(nf):
+                Af[:, k] = A[:, idx[k]]
+                gf[k] = g[idx[k]]
+            K = Af @ Af.T
+            for i in range(n):
+                K[i, i] += eps
+            z = np.linalg.solve(K, Af @ gf)
+            df = -(gf - Af.T @ z) / eps
+            for k in range(nf):
+                d[idx[k]] = df[k]
+        t = 1.0
+        while True:
+            a_new = np.minimum(np.maximum(a + t * d, lo), hi)
+            r_new = A @ a_new - b
+            f_new = 0.5 * (r_new @ r_new) + 0.5 * eps * (a_new @ a_new)
+            if f_new <= f + 1e-4 * (g @ (a_new - a)) or t < 1e-8:
+                break
+            t *= 0.5
+        dec = f - f_new
+        a, r, f = a_new, r_new, f_new
+        if dec <= 1e-9 * (1.0 + f):
+            break
+    return a, it

@@ -74,9 +74,12 @@ class MuscleSim:
         states = self.p.getLinkStates(self.body, self.links, computeForwardKinematics=1)
         return np.array([s[4] for s in states]), np.array([s[5] for s in states])
 
-    def step(self, excitation: np.ndarray) -> np.ndarray:
-        """One physics step with the given excitation (desired activation) per muscle; returns torques."""
-        pos, quat = self.link_pos_quat()
+    def step(self, excitation: np.ndarray, frames=None) -> np.ndarray:
+        """One physics step with the given excitation per muscle; returns the muscle joint torques.
+
+        frames: (link_pos, link_quat) of the current state if the caller already read them.
+        """
+        pos, quat = frames if frames is not None else self.link_pos_quat()
         a = self.activation.step(excitation, self.timestep_s)
         tau, st = self.muscles.step_fast(pos, quat, a, self.timestep_s)
         self.io.apply_torques(tau)

@@ -24,6 +24,9 @@ class InstantActivation:
     def reset(self, a0: np.ndarray | float = 0.0) -> None:
         self.a = np.zeros(self.n) + a0
 
+    def bounds(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        return np.zeros(self.n), np.ones(self.n)
+
     def excitation_for(self, a_target: np.ndarray, dt_s: float) -> np.ndarray:
         return np.clip(a_target, 0.0, 1.0)
 
@@ -42,6 +45,14 @@ class FirstOrderActivation:
 
     def reset(self, a0: np.ndarray | float = 0.0) -> None:
         self.a = np.full(self.n, 0.0) + a0
+
+    def bounds(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Activations reachable at the next step (excitation 0 and 1)."""
+        a = self.a
+        s = 0.5 + 1.5 * a
+        lo = a * np.exp(-dt_s * s / self.tau_deact_s)
+        hi = 1.0 + (a - 1.0) * np.exp(-dt_s / (self.tau_act_s * s))
+        return lo, hi
 
     def excitation_for(self, a_target: np.ndarray, dt_s: float) -> np.ndarray:
         """Excitation in [0, 1] that brings the activation as close to a_target as one step allows."""

@@ -212,6 +212,10 @@ class MuscleLayer:
         self._k_joint_link = self.joint_link.astype(np.int64)
         self._k_pt_local = np.ascontiguousarray(self.pt_local, dtype=float)
         self._k_pt_w = np.ascontiguousarray(self.pt_w, dtype=float)
+        self._k_seg_start = self.seg_start.astype(np.int64)
+        self._k_seg_end = np.append(self.seg_start[1:], len(self.seg_from)).astype(np.int64)
+        self._k_pt_start = self.pt_start.astype(np.int64)
+        self._k_pt_end = np.append(self.pt_start[1:], len(self.pt_link)).astype(np.int64)
 
     # ------------------------------------------------------------------ geometry
     def _stack(self, link_pos: np.ndarray, link_rot: np.ndarray) -> np.ndarray:
@@ -317,6 +321,17 @@ class MuscleLayer:
             self._k_sub, self.ndof)
         self._prev_lbar = lbar
         return tau, MuscleState(length, lbar, lbar_dot, force, cap, pas)
+
+    def moment_arms_fast(self, link_pos: np.ndarray, link_quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`moment_arms` from link quaternions, compiled."""
+        from ._kernels import moment_arms
+
+        sf, st_, sm = self._k_seg
+        return moment_arms(np.ascontiguousarray(link_pos, dtype=float), np.ascontiguousarray(link_quat, dtype=float),
+                           self._k_pt_link, self._k_pt_local, self._k_pt_anchor, self._k_pt_w, self.A, sf, st_, sm,
+                           self._k_seg_start, self._k_seg_end, self._k_pt_start, self._k_pt_end,
+                           self._k_joint_link, self._k_joint_dof, self._k_joint_sph, self._k_rev_axis, self._k_sub,
+                           self.ndof, self.M)
 
     def torques_from_forces(self, unit, force_n, link_pos, link_rot) -> np.ndarray:
         """Joint torques (ndof,) of muscle tensions force_n (M,) along the current path."""

@@ -25,7 +25,11 @@ from .results import EpisodeConfig, EpisodeResult, EpisodeTraces, group_activati
 RECORD_HZ = 30.0  # traces and survival frames at the clips' frame rate
 DEFAULT_FALL_HEIGHT_M = 0.55  # pelvis height below which the character has fallen (standing: 0.88 m)
 DEFAULT_WALK_DURATION_S = 20.0
-MAX_SPEED_MPS = 50.0  # faster than this = the simulation diverged
+MAX_SPEED_MPS = 50.0
+# Activation dynamics of episodes: "none" (activation = excitation, as MASS and the thesis). With
+# first-order dynamics (Thelen 2003, 10/40 ms) the stiff stable-PD walk layer falls within 0.1 s
+# (measured); options={"activation_dynamics": "first_order"} or {"fatigue": True} select them.
+DEFAULT_ACTIVATION_DYNAMICS = "none"  # faster than this = the simulation diverged
 FOOT_LINKS = ("right_ankle", "left_ankle")
 END_EFFECTORS = ("right_wrist", "left_wrist", "right_ankle", "left_ankle", "neck")
 
@@ -96,8 +100,9 @@ class Recorder:
         rel_c = (link_pos[self.ee_links] - state.base_pos) @ Hc.T
         rel_r = (ref_links[self.ee_links] - ref_pos) @ Hr.T
         ee = float(np.linalg.norm(rel_c - rel_r, axis=1).mean())
-        # pelvis: reference re-anchored on the character at the start of each cycle (looping clips)
-        cycle = int(t_s // self.cycle_s) if self.loop else 0
+        # pelvis: for looping clips the reference is re-anchored on the character every half cycle
+        # (a policy may walk at its own speed and heading; standing still still fails by ~0.6 m)
+        cycle = int(t_s // (0.5 * self.cycle_s)) if self.loop else 0
         if cycle != self.anchor_cycle:
             self.anchor_cycle = cycle
             self.anchor = (state.base_pos.copy(), _yaw(state.base_quat), ref_pos.copy(), _yaw(ref_quat))
@@ -126,7 +131,7 @@ def run_episode(config: EpisodeConfig, *, traces: bool = True) -> EpisodeResult:
     layer, coordinator = policy.layer, policy.coordinator
     sim = MuscleSim(character, fatigue=bool(config.options.get("fatigue", False)),
                     keep_passive=config.keep_passive_force,
-                    activation_dynamics=str(config.options.get("activation_dynamics", "first_order")))
+                    activation_dynamics=str(config.options.get("activation_dynamics", DEFAULT_ACTIVATION_DYNAMICS)))
     try:
         return _run(config, character, sim, policy, layer, coordinator, traces, wall0)
     finally:
@@ -135,6 +140,9 @@ def run_episode(config: EpisodeConfig, *, traces: bool = True) -> EpisodeResult:
 
 def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0) -> EpisodeResult:
     rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(int(config.seed))))
+    f0_scale = float(config.options.get("f0_scale", 1.0))  # calibration experiments only
+    if f0_scale != 1.0:
+        sim.muscles.f0 = sim.muscles.f0 * f0_scale
     sim.set_strength(character.strength_vector(config.strength))
     layer.reset(sim.p, sim.body, sim.io, rng)
     coordinator.reset()
@@ -163,17 +171,19 @@ def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0)
     for step in range(n_steps):
         t = step * dt
         tau_des = layer.desired_torques(sim.p, sim.body, sim.io, state, t)
+        frames = sim.link_pos_quat()
         if step % coord_every == 0:
-            pos, rot = sim.link_frames()
-            G, length = sim.muscles.moment_arms(pos, rot)
+            G, length = sim.muscles.moment_arms_fast(*frames)
             ms = sim.muscles.muscle_state(length, dt)
-            out = coordinator.solve(tau_des, G, ms.active_capacity_n, ms.passive_n)
-            a_target = out.activation
-            if first:  # start with the activations of the first solution: no start-up transient
-                sim.activation.reset(a_target)
+            if first:  # start from the activations of an unconstrained solution: no start-up transient
+                out = coordinator.solve(tau_des, G, ms.active_capacity_n, ms.passive_n)
+                sim.activation.reset(out.activation)
                 first = False
+            lo, hi = sim.activation.bounds(dt)
+            out = coordinator.solve(tau_des, G, ms.active_capacity_n, ms.passive_n, lo, hi)
+            a_target = out.activation
         u = sim.activation.excitation_for(a_target, dt)
-        tau = sim.step(u)
+        tau = sim.step(u, frames)
         a = sim.activation.a
         effort += float(a @ a) * dt
         nd = float(np.linalg.norm(tau_des))

@@ -200,3 +200,14 @@ def test_compiled_kernel_matches_numpy_reference(character):
         assert np.allclose(s1.length_m, s2.length_m, atol=1e-12)
         assert np.allclose(s1.force_n, s2.force_n, rtol=1e-9, atol=1e-9)
         assert np.allclose(t1, t2, rtol=1e-9, atol=1e-8), np.abs(t1 - t2).max()
+
+
+def test_compiled_moment_arms_match_numpy(character, layer):
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(9)
+    q = random_pose(character.spec, rng)
+    pos, rot = frames(character.spec, q)
+    G1, l1 = layer.moment_arms(pos, rot)
+    G2, l2 = layer.moment_arms_fast(pos, Rotation.from_matrix(rot).as_quat())
+    assert np.allclose(G1, G2, atol=1e-12) and np.allclose(l1, l2, atol=1e-12)

@@ -30,8 +30,9 @@
 # of the thesis's Table 4.1 (Castillo 2023; per-unit values of the Lee et al. 2019 model) use those
 # values; the others cite their source (`source`). Character rule: f0_character = f0_n * (45.0 /
 # 61.4), i.e. force scales with body mass from the 61.4 kg adult of Lee et al. 2019 / MuscleVAE to
-# this 45 kg humanoid, so strength-to-weight is that of the adult. Moment arms scale with the body's
-# size through the landmarks.
+# this 45 kg humanoid, so strength-to-weight is that of the adult; then a calibration factor (below,
+# 1.5) is applied, measured as the least that lets the healthy character perform the DeepMimic walk.
+# Moment arms scale with the body's size through the landmarks.
 # Length normalizers (eq. 23 of the MuscleVAE supplementary): l_tnorm = 0.2 (tendon slack as a fraction
 # of rest length) and l_mtnorm = 1.0 (optimal fibre length as a fraction of rest length) unless given:
 # at the standing rest pose l̄ = 0.8, the passive force starts above 1.2 x rest length.
@@ -39,7 +40,13 @@ schema_version: 1
 character: humanoid
 scaling:
   reference_mass_kg: 61.4
-  rule: "f0 scaled by body mass: f0_character = f0_n * 45.0 / 61.4"
+  # Calibration (measured, see README "Strength calibration"): with mass-scaled literature forces the
+  # character cannot realize the torques of the DeepMimic walk policy (trained with torque motors):
+  # with exact static optimization every step it fell after 1.5 s (x1.0) and 1.4-3.1 s (x1.25); at
+  # x1.5 it walks. All forces are therefore multiplied by this factor; deficit levels are relative
+  # to the calibrated f0.
+  calibration: 1.5
+  rule: "f0_character = f0_n * (45.0 / 61.4) * calibration"
 defaults:
   l_tnorm: 0.2
   l_mtnorm: 1.0

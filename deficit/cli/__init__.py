@@ -13,8 +13,31 @@ app = typer.Typer(
 
 def _mount() -> None:
     from . import model as model_cli
+    from . import run as run_cli
 
     app.add_typer(model_cli.app, name="model")
+    app.command("run")(run_cli.run)
+    app.command("train")(run_cli.train)
+    app.add_typer(run_cli.policy_app, name="policy")
+    app.add_typer(run_cli.bench_app, name="bench")
+    try:  # sub-apps of other modules (motion, sweep, report), mounted when present
+        from . import motion as motion_cli
+
+        app.add_typer(motion_cli.app, name="motion")
+    except ImportError:
+        pass
+    try:
+        from . import sweep as sweep_cli
+
+        app.command("sweep")(sweep_cli.sweep)
+    except ImportError:
+        pass
+    try:
+        from . import report as report_cli
+
+        app.command("report")(report_cli.report)
+    except ImportError:
+        pass
 
 
 _mount()

@@ -30,8 +30,8 @@ class StaticOptimization:
 
     kind = "static_optimization"
 
-    def __init__(self, ndof: int, n_muscles: int, effort_weight: float = 1e-3, tol: float = 1e-8,
-                 max_iter: int = 50, dof_weights: np.ndarray | None = None):
+    def __init__(self, ndof: int, n_muscles: int, effort_weight: float = 1e-3, tol: float = 1e-7,
+                 max_iter: int = 100, dof_weights: np.ndarray | None = None):
         self.ndof, self.M = ndof, n_muscles
         self.eps = float(effort_weight)
         self.tol = tol
@@ -45,43 +45,21 @@ class StaticOptimization:
     def config(self) -> dict:
         return {"kind": self.kind, "effort_weight": self.eps, "tol": self.tol, "max_iter": self.max_iter}
 
-    def solve(self, tau_des: np.ndarray, G: np.ndarray, capacity: np.ndarray, passive: np.ndarray) -> CoordinatorOutput:
-        """Activations realizing tau_des (ndof,) as closely as the muscles allow (and least effort)."""
+    def solve(self, tau_des: np.ndarray, G: np.ndarray, capacity: np.ndarray, passive: np.ndarray,
+              lower: np.ndarray | None = None, upper: np.ndarray | None = None) -> CoordinatorOutput:
+        """Activations realizing tau_des (ndof,) as closely as the muscles allow (and least effort).
+
+        lower/upper (M,): the activations reachable this step (activation dynamics); default [0, 1].
+        """
+        from .._kernels import bounded_ridge
+
         sw = np.sqrt(self.w)
-        A = (G * capacity[None, :]) * sw[:, None]
+        A = np.ascontiguousarray((G * capacity[None, :]) * sw[:, None])
         tau_p = G @ passive
         b = (tau_des - tau_p) * sw
-        eps = self.eps
-        a = self.a if self.a is not None and self.a.shape == (self.M,) else np.zeros(self.M)
-        r = A @ a - b
-        f = 0.5 * (r @ r) + 0.5 * eps * (a @ a)
-        hdiag = np.einsum("ij,ij->j", A, A) + eps
-        it = 0
-        for it in range(1, self.max_iter + 1):
-            g = A.T @ r + eps * a
-            # projected-gradient optimality measure
-            pg = np.where(a <= 0.0, np.minimum(g, 0.0), np.where(a >= 1.0, np.maximum(g, 0.0), g))
-            if np.abs(pg).max() < self.tol * (1.0 + np.abs(b).max()):
-                break
-            delta = min(1e-3, float(np.abs(pg).max()))
-            active = ((a <= delta) & (g > 0.0)) | ((a >= 1.0 - delta) & (g < 0.0))
-            free = ~active
-            d = np.empty(self.M)
-            d[active] = -g[active] / hdiag[active]
-            Af = A[:, free]
-            gf = g[free]
-            # (Af^T Af + eps I)^-1 gf = (gf - Af^T (eps I + Af Af^T)^-1 Af gf) / eps
-            K = Af @ Af.T
-            K[np.diag_indices_from(K)] += eps
-            d[free] = -(gf - Af.T @ np.linalg.solve(K, Af @ gf)) / eps
-            t = 1.0
-            while True:
-                a_new = np.clip(a + t * d, 0.0, 1.0)
-                r_new = A @ a_new - b
-                f_new = 0.5 * (r_new @ r_new) + 0.5 * eps * (a_new @ a_new)
-                if f_new <= f + 1e-4 * (g @ (a_new - a)) or t < 1e-8:
-                    break
-                t *= 0.5
-            a, r, f = a_new, r_new, f_new
+        lo = np.zeros(self.M) if lower is None else np.ascontiguousarray(lower, dtype=float)
+        hi = np.ones(self.M) if upper is None else np.ascontiguousarray(upper, dtype=float)
+        a0 = self.a if self.a is not None and self.a.shape == (self.M,) else np.zeros(self.M)
+        a, it = bounded_ridge(A, b, self.eps, lo, hi, a0, self.tol, self.max_iter)
         self.a = a
-        return CoordinatorOutput(activation=a, torque=(A @ a) / sw + tau_p, iterations=it)
+        return CoordinatorOutput(activation=a, torque=(A @ a) / sw + tau_p, iterations=int(it))

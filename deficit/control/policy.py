@@ -37,7 +37,7 @@ class Policy:
     loop: bool
     cycle_s: float
     clip_duration_s: float
-    coordinator_every: int = 2  # 240 Hz / 2 = 120 Hz activation updates
+    coordinator_every: int = 1  # activations recomputed every 240 Hz step (the walk needs it)
     meta: dict = field(default_factory=dict)
 
     def phase(self, t_s: float) -> float:

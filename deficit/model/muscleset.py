@@ -62,7 +62,8 @@ class MuscleSetFile:
     sha256: str
     muscles: list[MuscleDef] = field(default_factory=list)
     group_members: dict[str, list[str]] = field(default_factory=dict)  # group -> base names
-    mass_scale: float = 1.0
+    mass_scale: float = 1.0  # f0_character / f0_literature (mass ratio x calibration)
+    calibration: float = 1.0
 
 
 def load_muscle_file(path: str | Path, spec: HumanoidSpec) -> MuscleSetFile:
@@ -80,7 +81,12 @@ def load_muscle_file(path: str | Path, spec: HumanoidSpec) -> MuscleSetFile:
 
     scaling = data.get("scaling", {})
     ref_mass = float(scaling.get("reference_mass_kg", spec.mass_kg))
-    out.mass_scale = spec.mass_kg / ref_mass  # f0 scales with body mass (documented in the file)
+    calibration = float(scaling.get("calibration", 1.0))
+    if not calibration > 0:
+        raise MuscleSetError(f"{path}: scaling.calibration: expected a positive factor, got {calibration!r}")
+    out.calibration = calibration
+    # f0 scales with body mass, times the documented calibration factor
+    out.mass_scale = spec.mass_kg / ref_mass * calibration
 
     landmarks = data.get("landmarks") or {}
     for lname, lm in landmarks.items():

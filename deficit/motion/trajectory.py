@@ -87,3 +87,148 @@ class ReferenceTrajectory:
             else:
                 joints[name] = float((1 - u) * q[i0] + u * q[i1])
         return pos, quat, joints
+
+    # ------------------------------------------------------------------------------------------
+    # derived quantities (added by the motion engineer; existing fields unchanged)
+
+    def times_s(self) -> np.ndarray:
+        """(T,) frame times in s."""
+        return np.arange(self.num_frames) / self.fps
+
+    def resample(self, fps: float) -> "ReferenceTrajectory":
+        """The clip at a new frame rate (slerp for rotations, linear for positions and angles).
+
+        The new clip covers [0, duration]: round(duration * fps) + 1 frames, the last one at the
+        clip's end when duration * fps is an integer. Contacts are taken from the nearest frame.
+        """
+        fps = float(fps)
+        if not fps > 0:
+            raise ValueError(f"resample: fps must be positive, got {fps}")
+        n = int(round(self.duration_s * fps)) + 1
+        t = np.minimum(np.arange(n) / fps, self.duration_s)
+        return self.sample(t, fps)
+
+    def sample(self, t_s: np.ndarray, fps: float) -> "ReferenceTrajectory":
+        """Frames at times t_s (within [0, duration]) as a new trajectory stored at `fps`."""
+        from scipy.spatial.transform import Rotation, Slerp
+
+        t_s = np.clip(np.asarray(t_s, dtype=float), 0.0, self.duration_s)
+        src_t = self.times_s()
+        if self.num_frames == 1:
+            idx = np.zeros(len(t_s), dtype=int)
+            root_pos = self.root_pos[idx]
+            root_quat = self.root_quat[idx]
+            joints = {k: v[idx] for k, v in self.joint_q.items()}
+        else:
+            root_pos = np.stack([np.interp(t_s, src_t, self.root_pos[:, k]) for k in range(3)], axis=1)
+            root_quat = Slerp(src_t, Rotation.from_quat(self.root_quat))(t_s).as_quat()
+            joints = {}
+            for k, q in self.joint_q.items():
+                if q.ndim == 2:
+                    joints[k] = Slerp(src_t, Rotation.from_quat(q))(t_s).as_quat()
+                else:
+                    joints[k] = np.interp(t_s, src_t, q)
+        contacts = None
+        if self.contacts is not None:
+            near = np.clip(np.rint(t_s * self.fps).astype(int), 0, self.num_frames - 1)
+            contacts = np.asarray(self.contacts)[near]
+        return ReferenceTrajectory(
+            name=self.name, fps=fps, root_pos=root_pos, root_quat=_continuous(root_quat),
+            joint_q={k: (_continuous(v) if v.ndim == 2 else v) for k, v in joints.items()},
+            loop=self.loop, source=self.source, cycle_offset_m=np.array(self.cycle_offset_m, dtype=float),
+            contacts=contacts,
+        )
+
+    def velocities(self) -> dict:
+        """Finite-difference velocities (central inside, one-sided at the ends).
+
+        Returns {"root_lin_vel": (T, 3) m/s world, "root_ang_vel": (T, 3) rad/s world,
+        "joint_qd": {joint: (T, 3) rad/s in the child frame (PyBullet's convention) or (T,) rad/s}}.
+        Looping clips wrap around at the ends (the root offset per cycle is taken into account).
+        """
+        from scipy.spatial.transform import Rotation
+
+        T = self.num_frames
+        if T < 2:
+            z = np.zeros((T, 3))
+            return {"root_lin_vel": z, "root_ang_vel": z.copy(),
+                    "joint_qd": {k: (np.zeros((T, 3)) if v.ndim == 2 else np.zeros(T)) for k, v in self.joint_q.items()}}
+        idx = np.arange(T)
+        lo = np.maximum(idx - 1, 0)
+        hi = np.minimum(idx + 1, T - 1)
+        dt = (hi - lo) / self.fps
+        pos = self.root_pos
+        lin = (pos[hi] - pos[lo]) / dt[:, None]
+        R = Rotation.from_quat(self.root_quat)
+        ang = (R[hi] * R[lo].inv()).as_rotvec() / dt[:, None]  # world frame
+        jqd = {}
+        for k, q in self.joint_q.items():
+            if q.ndim == 2:
+                Q = Rotation.from_quat(q)
+                jqd[k] = (Q[lo].inv() * Q[hi]).as_rotvec() / dt[:, None]  # child frame
+            else:
+                jqd[k] = (q[hi] - q[lo]) / dt
+        return {"root_lin_vel": lin, "root_ang_vel": ang, "joint_qd": jqd}
+
+    def joint_q_list(self, frame: int, joint_names: list[str]) -> list:
+        """Joint positions of one frame as the list StateIO.reset takes (spec order)."""
+        out = []
+        for n in joint_names:
+            q = self.joint_q[n]
+            out.append(np.asarray(q[frame], dtype=float) if q.ndim == 2 else float(q[frame]))
+        return out
+
+
+def _continuous(q: np.ndarray) -> np.ndarray:
+    """Flip quaternion signs so consecutive frames lie in the same hemisphere. (T, 4) -> (T, 4)."""
+    q = np.array(q, dtype=float, copy=True)
+    for i in range(1, len(q)):
+        if np.dot(q[i], q[i - 1]) < 0:
+            q[i] = -q[i]
+    return q
+
+
+def close_loop(traj: ReferenceTrajectory) -> ReferenceTrajectory:
+    """Make the last frame repeat the first pose by spreading the mismatch linearly over the clip.
+
+    Each rotation q(t) becomes q(t) · exp(u · log(q(T)^-1 q(0))) with u = t / T (hinge angles and
+    root height likewise), so the clip loops without a jump. The horizontal root displacement
+    over the clip is kept and becomes `cycle_offset_m`; the root heading mismatch is spread too.
+    """
+    from scipy.spatial.transform import Rotation
+
+    T = traj.num_frames
+    u = (np.arange(T) / (T - 1))[:, None]
+
+    def fix_rot(q):
+        R = Rotation.from_quat(q)
+        delta = (R[-1].inv() * R[0]).as_rotvec()
+        return _continuous((R * Rotation.from_rotvec(u * delta[None, :])).as_quat())
+
+    joints = {k: (fix_rot(v) if v.ndim == 2 else v + u[:, 0] * (v[0] - v[-1])) for k, v in traj.joint_q.items()}
+    root_pos = traj.root_pos.copy()
+    root_pos[:, 1] += u[:, 0] * (root_pos[0, 1] - root_pos[-1, 1])
+    off = root_pos[-1] - root_pos[0]
+    off[1] = 0.0
+    return ReferenceTrajectory(name=traj.name, fps=traj.fps, root_pos=root_pos, root_quat=fix_rot(traj.root_quat),
+                               joint_q=joints, loop=True, source=traj.source, cycle_offset_m=off,
+                               contacts=traj.contacts)
+
+
+def repeat_cycles(traj: ReferenceTrajectory, cycles: int) -> ReferenceTrajectory:
+    """`cycles` repetitions of a looping clip in one trajectory (root advancing by cycle_offset_m).
+
+    The seam frames are not duplicated: (T - 1) * cycles + 1 frames.
+    """
+    if cycles < 1:
+        raise ValueError(f"cycles must be >= 1, got {cycles}")
+    n = traj.num_frames - 1
+    idx = np.concatenate([np.arange(n)] * cycles + [[n]])
+    k = np.concatenate([np.full(n, c) for c in range(cycles)] + [[cycles - 1]])
+    root_pos = traj.root_pos[idx] + k[:, None] * np.asarray(traj.cycle_offset_m)[None, :]
+    return ReferenceTrajectory(
+        name=traj.name, fps=traj.fps, root_pos=root_pos, root_quat=_continuous(traj.root_quat[idx]),
+        joint_q={j: (_continuous(v[idx]) if v.ndim == 2 else v[idx]) for j, v in traj.joint_q.items()},
+        loop=True, source=traj.source, cycle_offset_m=np.asarray(traj.cycle_offset_m) * cycles,
+        contacts=None if traj.contacts is None else np.asarray(traj.contacts)[idx],
+    )

@@ -1,0 +1,205 @@
+"""`deficit run`, `deficit policy info`, `deficit train`, `deficit bench baseline`."""
+from __future__ import annotations
+
+import json
+import math
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+console = Console()
+
+
+def _fail(msg: str) -> None:
+    console.print(f"[red]error:[/red] {msg}")
+    raise typer.Exit(2)
+
+
+def parse_strength(items: list[str], character) -> dict[str, float]:
+    """NAME=LEVEL items (NAME: group, muscle, base name or 'all'; optional side suffix NAME@left)."""
+    out: dict[str, float] = {}
+    for it in items or []:
+        if "=" not in it:
+            raise ValueError(f"--strength {it!r}: expected NAME=LEVEL, e.g. gluteus_medius=0.6")
+        name, lvl = it.split("=", 1)
+        side = "both"
+        if "@" in name:
+            name, side = name.split("@", 1)
+        try:
+            level = float(lvl)
+        except ValueError:
+            raise ValueError(f"--strength {it!r}: level {lvl!r} is not a number") from None
+        if not 0.0 <= level <= 1.0 or math.isnan(level):
+            raise ValueError(f"--strength {it!r}: level {level} is outside [0, 1]")
+        for m in character.resolve(name, side):
+            out[m] = min(out.get(m, 1.0), level)
+    return out
+
+
+def run(
+    motion: str = typer.Option(..., "--motion", "-m", help="walk | balance | jumping_jack | FILE.bvh"),
+    policy: str = typer.Option(None, "--policy", help="Policy checkpoint (default: the motion's built-in policy)."),
+    strength: list[str] = typer.Option(None, "--strength", "-s",
+                                       help="NAME=LEVEL (group, muscle or 'all'; NAME@left/right for one side); repeatable."),
+    seed: int = typer.Option(0, "--seed"),
+    duration: float = typer.Option(None, "--duration", help="Simulated seconds (default: walk 20 s, others clip + 1 s)."),
+    model: str = typer.Option("humanoid", "--model"),
+    coordinator: str = typer.Option(None, "--coordinator", help="network | static_optimization (default: the policy's)."),
+    render: str = typer.Option(None, "--render", help="Also write an animated GIF of the episode."),
+    json_out: bool = typer.Option(False, "--json", help="Print JSON."),
+):
+    """Run one episode and print its outcome.
+
+    Example: deficit run --motion walk --strength gluteus_medius=0.6 --seed 1 --json
+    """
+    from ..model import load_character
+    from ..results import EpisodeConfig
+    from ..sim import run_episode
+
+    try:
+        ch = load_character(model)
+        st = parse_strength(strength, ch)
+        opts = {"coordinator": coordinator} if coordinator else {}
+        cfg = EpisodeConfig(motion=motion, model=model, policy=policy, strength=st, seed=seed, duration_s=duration,
+                            target=",".join(s.split("=")[0] for s in (strength or [])), options=opts)
+        res = run_episode(cfg, traces=True)
+    except (KeyError, ValueError, FileNotFoundError, NotImplementedError) as e:
+        _fail(str(e).strip('"'))
+    if render:
+        from ..report.render import render_episode_gif  # noqa: F401 (issue 6)
+
+        render_episode_gif(cfg, render)
+    d = {
+        "motion": motion, "seed": seed, "survived_frames": res.survived_frames, "clip_frames": res.clip_frames,
+        "success": res.success, "survived": res.survived, "achieved": res.achieved, "fall_reason": res.fall_reason,
+        "fall_time_s": None if math.isnan(res.fall_time_s) else res.fall_time_s,
+        "tracking_error_rad": res.tracking_error_rad, "ee_deviation_m": res.ee_deviation_m,
+        "pelvis_deviation_m": res.pelvis_deviation_m, "effort": res.effort, "torque_shortfall": res.torque_shortfall,
+        "wall_time_s": res.wall_time_s, "sim_time_s": res.sim_time_s, "strength": st,
+        "group_activation": res.group_activation,
+    }
+    if json_out:
+        print(json.dumps(d, indent=1, default=float))
+        return
+    console.print(f"[bold]{motion}[/bold] seed {seed}: survived {res.survived_frames}/{res.clip_frames} frames, "
+                  f"success={res.success} (survived={res.survived}, achieved={res.achieved})"
+                  + (f", {res.fall_reason} at {res.fall_time_s:.2f} s" if res.fall_reason else ""))
+    console.print(f"tracking error {res.tracking_error_rad:.3f} rad, torque shortfall {res.torque_shortfall:.3f}, "
+                  f"effort {res.effort:.2f}, {res.sim_time_s / res.wall_time_s:.2f}x real time")
+    t = Table("group", "mean activation", "peak activation")
+    for g, v in sorted(res.group_activation.items()):
+        t.add_row(g, f"{v['mean']:.3f}", f"{v['peak']:.3f}")
+    console.print(t)
+
+
+policy_app = typer.Typer(help="Inspect policy checkpoints.", no_args_is_help=True)
+
+
+@policy_app.command("info")
+def policy_info(file: str = typer.Argument(..., help="Checkpoint (.pt) or a built-in motion name."),
+                json_out: bool = typer.Option(False, "--json")):
+    """Show a checkpoint's metadata: format, character and muscle-set hash, motion and clip hash, rates,
+    layers, training settings, library versions.
+
+    Example: deficit policy info walk --json
+    """
+    from ..control.policy import BUILTIN_MOTIONS, PolicyError, builtin_policy_path, read_checkpoint
+
+    path = builtin_policy_path(file) if file in BUILTIN_MOTIONS else file
+    try:
+        ck = read_checkpoint(path)
+    except (PolicyError, FileNotFoundError) as e:
+        _fail(str(e))
+    meta = {k: v for k, v in ck.items() if k != "coordinator"}
+    meta["coordinator"] = {k: v for k, v in ck["coordinator"].items() if k not in ("state_dict",)}
+    meta["coordinator"]["config"] = {k: v for k, v in meta["coordinator"].get("config", {}).items() if k != "pairs"}
+    meta["path"] = str(path)
+    if json_out:
+        print(json.dumps(meta, indent=1, default=str))
+        return
+    for k, v in meta.items():
+        console.print(f"[bold]{k}[/bold]: {v}")
+
+
+def train(
+    motion: str = typer.Option(..., "--motion", "-m", help="walk | balance | jumping_jack | FILE.bvh"),
+    out: str = typer.Option(None, "--out", "-o", help="Checkpoint to write (default: policies/<motion>.pt)."),
+    seconds: float = typer.Option(8.0, "--seconds", help="Seconds of rollouts per seed for the training states."),
+    seeds: int = typer.Option(2, "--seeds"),
+    epochs: int = typer.Option(40, "--epochs"),
+    seed: int = typer.Option(0, "--seed"),
+    json_out: bool = typer.Option(False, "--json"),
+):
+    """Train what the motion needs (the muscle-coordination network) on CPU and write a checkpoint.
+
+    Example: deficit train --motion balance --out balance.pt
+    """
+    from pathlib import Path
+
+    from rich.progress import Progress
+
+    from ..control.policy import default_policy, motion_source, save_policy
+    from ..control.train import collect_states, realization_error, train_network
+    from ..model import load_character
+
+    ch = load_character("humanoid")
+    try:
+        mid, _ = motion_source(motion)
+        pol = default_policy(motion, ch)
+    except (FileNotFoundError, ValueError, KeyError) as e:
+        _fail(str(e))
+    with Progress(console=console, transient=True) as prog:
+        t1 = prog.add_task("rollouts", total=int(seconds * seeds) + 1)
+        data = collect_states(pol.layer, ch, seconds, list(range(seeds)), progress=lambda: prog.advance(t1))
+        t2 = prog.add_task("training", total=epochs)
+        net, info = train_network(ch, data, epochs=epochs, seed=seed, progress=lambda e, l: prog.advance(t2))
+    err_net = realization_error(net, ch, data)
+    pol.coordinator = net
+    info["realization_error_network"] = err_net
+    dest = Path(out or f"policies/{mid}.pt")
+    save_policy(dest, pol, ch, training=info)
+    d = {"checkpoint": str(dest), "motion": mid, "samples": info["samples"], "train_time_s": info["train_time_s"],
+         "final_loss": info["loss_history"][-1], "realization_error_network": err_net}
+    if json_out:
+        print(json.dumps(d, indent=1))
+    else:
+        console.print(d)
+
+
+bench_app = typer.Typer(help="Benchmarks.", no_args_is_help=True)
+
+
+@bench_app.command("baseline")
+def bench_baseline(seeds: int = typer.Option(10, "--seeds"),
+                   motions: list[str] = typer.Option(["walk", "balance", "jumping_jack"], "--motion"),
+                   json_out: bool = typer.Option(False, "--json")):
+    """At 100% strength, each clip over N seeds: successes and mean tracking error (issue 4 acceptance).
+
+    Example: deficit bench baseline --seeds 10 --json
+    """
+    from ..results import EpisodeConfig
+    from ..sim import run_episode
+
+    out = {"motions": {}}
+    for m in motions:
+        succ, errs, rows = 0, [], []
+        for s in range(seeds):
+            r = run_episode(EpisodeConfig(motion=m, seed=s), traces=False)
+            succ += int(r.success)
+            errs.append(r.tracking_error_rad)
+            rows.append({"seed": s, "success": r.success, "survived_frames": r.survived_frames,
+                         "clip_frames": r.clip_frames, "fall_reason": r.fall_reason,
+                         "realtime_factor": r.sim_time_s / r.wall_time_s})
+            if not json_out:
+                console.print(f"{m} seed {s}: success={r.success} frames {r.survived_frames}/{r.clip_frames} "
+                              f"{r.fall_reason}")
+        out["motions"][m] = {"successes": succ, "seeds": seeds,
+                             "mean_tracking_error_rad": float(sum(errs) / len(errs)), "episodes": rows}
+    if json_out:
+        print(json.dumps(out, indent=1))
+    else:
+        t = Table("motion", "successes", "mean tracking error (rad)")
+        for m, v in out["motions"].items():
+            t.add_row(m, f"{v['successes']}/{v['seeds']}", f"{v['mean_tracking_error_rad']:.3f}")
+        console.print(t)

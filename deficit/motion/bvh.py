@@ -1,0 +1,529 @@
+"""Reading and writing BVH (Biovision Hierarchy) motion files.
+
+Our own parser (see motions/README.md, "Why our own BVH code"): one pass over the text, motion
+data parsed by numpy, and every malformed input reported as a `BVHError` naming the file, the
+line, the offending value and what was expected.
+
+Conventions (the de-facto BVH standard, as MotionBuilder, Blender and CMU files use it):
+    * A joint's rotation channels are applied in the order they are listed, as intrinsic
+      rotations: CHANNELS 3 Zrotation Xrotation Yrotation means R = Rz(z) · Rx(x) · Ry(y).
+      Angles are degrees.
+    * A joint's local transform is T(translation) · R, where translation is its OFFSET, except
+      that the axes that have a position channel take the channel value instead of the offset
+      (MotionBuilder and CMU roots carry absolute positions in their position channels).
+    * Lengths are in the file's own unit (cm, inches, m, ...); this module never rescales.
+    * Any subset of the six channels, in any order, is allowed per joint (0 to 6 channels).
+
+Quaternions are (x, y, z, w), as PyBullet and scipy use them.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+CHANNEL_NAMES = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
+_CHANNEL_CANON = {c.lower(): c for c in CHANNEL_NAMES}
+
+
+class BVHError(ValueError):
+    """A malformed BVH file. `file` and `line` (1-based, or None) locate the problem."""
+
+    def __init__(self, file: str | os.PathLike | None, line: int | None, message: str):
+        self.file = str(file) if file is not None else "<bvh>"
+        self.line = line
+        self.detail = message
+        where = f"{self.file}:{line}" if line is not None else self.file
+        super().__init__(f"{where}: {message}")
+
+
+@dataclass
+class BvhJoint:
+    """One joint of a BVH hierarchy.
+
+    name      joint name as written in the file
+    parent    index of the parent joint in `Bvh.joints`, -1 for the root
+    offset    (3,) offset from the parent joint, file units
+    channels  channel names in file order, e.g. ("Zrotation", "Xrotation", "Yrotation")
+    end_site  (3,) End Site offset, file units, or None when the joint has no End Site
+    """
+
+    name: str
+    parent: int
+    offset: np.ndarray
+    channels: tuple[str, ...] = ()
+    end_site: np.ndarray | None = None
+
+    @property
+    def rotation_axes(self) -> str:
+        """Rotation channel axes in order, e.g. 'ZXY' ('' when the joint has none)."""
+        return "".join(c[0] for c in self.channels if c.endswith("rotation"))
+
+    @property
+    def position_axes(self) -> str:
+        return "".join(c[0] for c in self.channels if c.endswith("position"))
+
+
+@dataclass
+class Bvh:
+    """A parsed BVH file.
+
+    joints        joints in file (depth-first) order; joints[0] is the root
+    frame_time_s  seconds per frame
+    motion        (T, C) float64, channel values per frame in file order (degrees, file units)
+    path          file it was read from ("" when built in memory)
+    """
+
+    joints: list[BvhJoint]
+    frame_time_s: float
+    motion: np.ndarray
+    path: str = ""
+    _col: list[int] = field(default_factory=list, repr=False)
+
+    def __post_init__(self):
+        self.motion = np.asarray(self.motion, dtype=float).reshape(-1, self.num_channels)
+        self._col = []
+        k = 0
+        for j in self.joints:
+            self._col.append(k)
+            k += len(j.channels)
+
+    # -- basic facts ---------------------------------------------------------------------------
+    @property
+    def num_channels(self) -> int:
+        return int(sum(len(j.channels) for j in self.joints))
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.motion.shape[0])
+
+    @property
+    def fps(self) -> float:
+        return 1.0 / self.frame_time_s
+
+    @property
+    def duration_s(self) -> float:
+        return max(self.num_frames - 1, 0) * self.frame_time_s
+
+    @property
+    def names(self) -> list[str]:
+        return [j.name for j in self.joints]
+
+    def index(self, name: str) -> int:
+        for i, j in enumerate(self.joints):
+            if j.name == name:
+                return i
+        raise KeyError(f"{self.path or '<bvh>'}: no joint named {name!r}; joints: {self.names}")
+
+    def joint(self, name: str) -> BvhJoint:
+        return self.joints[self.index(name)]
+
+    def children(self, i: int) -> list[int]:
+        return [k for k, j in enumerate(self.joints) if j.parent == i]
+
+    def channel_columns(self, i: int) -> slice:
+        """Columns of `motion` holding joint i's channels."""
+        return slice(self._col[i], self._col[i] + len(self.joints[i].channels))
+
+    def channel(self, joint: str, channel: str) -> np.ndarray:
+        """(T,) values of one channel, e.g. channel('Hips', 'Xposition')."""
+        i = self.index(joint)
+        chans = self.joints[i].channels
+        if channel not in chans:
+            raise KeyError(f"joint {joint!r} has no channel {channel!r}; it has {list(chans)}")
+        return self.motion[:, self._col[i] + chans.index(channel)]
+
+    # -- transforms ----------------------------------------------------------------------------
+    def local_rotations(self, i: int) -> Rotation:
+        """Joint i's local rotations over all frames (a scipy Rotation of length T)."""
+        j = self.joints[i]
+        cols = self.channel_columns(i)
+        vals = self.motion[:, cols]
+        rot_idx = [k for k, c in enumerate(j.channels) if c.endswith("rotation")]
+        T = self.num_frames
+        if not rot_idx:
+            return Rotation.identity(T)
+        axes = "".join(j.channels[k][0] for k in rot_idx)
+        ang = vals[:, rot_idx]
+        if len(axes) <= 3 and all(axes[k] != axes[k + 1] for k in range(len(axes) - 1)):
+            return Rotation.from_euler(axes.upper(), ang, degrees=True)
+        r = Rotation.identity(T)
+        for k, a in enumerate(axes):
+            r = r * Rotation.from_euler(a.upper(), ang[:, k], degrees=True)
+        return r
+
+    def local_quats(self, i: int) -> np.ndarray:
+        """(T, 4) joint i's local rotation quaternions (x, y, z, w)."""
+        return self.local_rotations(i).as_quat()
+
+    def local_translations(self, i: int) -> np.ndarray:
+        """(T, 3) joint i's translation in its parent frame (offset, replaced by position channels)."""
+        j = self.joints[i]
+        out = np.repeat(j.offset[None, :].astype(float), self.num_frames, axis=0)
+        c0 = self._col[i]
+        for k, c in enumerate(j.channels):
+            if c.endswith("position"):
+                out[:, "XYZ".index(c[0])] = self.motion[:, c0 + k]
+        return out
+
+    def global_transforms(self) -> tuple[np.ndarray, np.ndarray]:
+        """World positions (T, J, 3) and rotation matrices (T, J, 3, 3) of every joint frame."""
+        T, J = self.num_frames, len(self.joints)
+        pos = np.zeros((T, J, 3))
+        rot = np.zeros((T, J, 3, 3))
+        for i, j in enumerate(self.joints):
+            R = self.local_rotations(i).as_matrix()
+            t = self.local_translations(i)
+            if j.parent < 0:
+                pos[:, i] = t
+                rot[:, i] = R
+            else:
+                Rp = rot[:, j.parent]
+                pos[:, i] = pos[:, j.parent] + np.einsum("tab,tb->ta", Rp, t)
+                rot[:, i] = Rp @ R
+        return pos, rot
+
+    def rest_positions(self) -> np.ndarray:
+        """(J, 3) joint positions in the rest pose (all rotations zero, root at its OFFSET)."""
+        J = len(self.joints)
+        pos = np.zeros((J, 3))
+        for i, j in enumerate(self.joints):
+            pos[i] = j.offset if j.parent < 0 else pos[j.parent] + j.offset
+        return pos
+
+    # -- editing -------------------------------------------------------------------------------
+    def set_local_rotations(self, i: int, quats: np.ndarray) -> None:
+        """Write joint i's rotation channels from (T, 4) quaternions (x, y, z, w).
+
+        Joints with 3 distinct rotation axes take the exact Euler decomposition in their channel
+        order; joints with one rotation channel take the twist angle about that axis (the
+        swing part is dropped: use it for hinge joints).
+        """
+        j = self.joints[i]
+        quats = np.asarray(quats, dtype=float).reshape(-1, 4)
+        if quats.shape[0] != self.num_frames:
+            raise ValueError(f"joint {j.name!r}: got {quats.shape[0]} rotations for {self.num_frames} frames")
+        axes = j.rotation_axes
+        rot_idx = [k for k, c in enumerate(j.channels) if c.endswith("rotation")]
+        c0 = self._col[i]
+        if len(axes) == 3 and len(set(axes)) == 3:
+            import warnings
+
+            with warnings.catch_warnings():  # gimbal lock warning: the decomposition stays exact
+                warnings.simplefilter("ignore", UserWarning)
+                ang = Rotation.from_quat(quats).as_euler(axes.upper(), degrees=True)
+            for k, col in enumerate(rot_idx):
+                self.motion[:, c0 + col] = ang[:, k]
+        elif len(axes) == 1:
+            a = "XYZ".index(axes)
+            ang = np.degrees(2.0 * np.arctan2(quats[:, a], quats[:, 3]))
+            self.motion[:, c0 + rot_idx[0]] = (ang + 180.0) % 360.0 - 180.0
+        elif not axes:
+            raise ValueError(f"joint {j.name!r} has no rotation channels")
+        else:
+            raise ValueError(f"joint {j.name!r}: cannot write rotations into channels {list(j.channels)}; "
+                             "use 1 or 3 distinct rotation channels")
+
+    def set_local_translations(self, i: int, xyz: np.ndarray) -> None:
+        """Write joint i's position channels from (T, 3) translations (file units)."""
+        j = self.joints[i]
+        xyz = np.asarray(xyz, dtype=float).reshape(-1, 3)
+        c0 = self._col[i]
+        for k, c in enumerate(j.channels):
+            if c.endswith("position"):
+                self.motion[:, c0 + k] = xyz[:, "XYZ".index(c[0])]
+
+
+# ----------------------------------------------------------------------------------------------
+# reading
+
+
+class _Tokens:
+    """Whitespace tokens of the HIERARCHY section with their 1-based line numbers."""
+
+    def __init__(self, path: str, lines: list[str], start: int, stop: int):
+        self.path = path
+        self.lines = lines
+        self.items: list[tuple[str, int]] = []
+        for ln in range(start, stop):
+            for tok in lines[ln].replace("{", " { ").replace("}", " } ").split():
+                self.items.append((tok, ln + 1))
+        self.k = 0
+        self.last_line = min(stop + 1, len(lines))  # the MOTION line (1-based), or the last line
+
+    def peek(self) -> tuple[str, int] | None:
+        return self.items[self.k] if self.k < len(self.items) else None
+
+    def next(self, expected: str) -> tuple[str, int]:
+        if self.k >= len(self.items):
+            if "'}'" in expected:
+                raise BVHError(self.path, self.last_line, f"unbalanced braces: the HIERARCHY ends here with "
+                                                          f"a joint still open; expected {expected}")
+            raise BVHError(self.path, self.last_line, f"HIERARCHY ends early: expected {expected}")
+        t = self.items[self.k]
+        self.k += 1
+        return t
+
+    def rest_of_line(self, line: int) -> list[str]:
+        out = []
+        while self.k < len(self.items) and self.items[self.k][1] == line and self.items[self.k][0] not in "{}":
+            out.append(self.items[self.k][0])
+            self.k += 1
+        return out
+
+    def floats(self, n: int, what: str) -> np.ndarray:
+        vals = []
+        for _ in range(n):
+            tok, ln = self.next(f"{n} numbers for {what}")
+            try:
+                vals.append(float(tok))
+            except ValueError:
+                raise BVHError(self.path, ln, f"non-numeric value {tok!r} in {what}; expected {n} numbers") from None
+        return np.array(vals, dtype=float)
+
+
+def _parse_joint(tk: _Tokens, joints: list[BvhJoint], parent: int, keyword_line: int, name: str) -> None:
+    path = tk.path
+    tok, ln = tk.next(f"'{{' after joint {name!r}")
+    if tok != "{":
+        raise BVHError(path, ln, f"expected '{{' after joint {name!r}, found {tok!r}")
+    offset = None
+    channels: tuple[str, ...] = ()
+    me = len(joints)
+    joints.append(BvhJoint(name=name, parent=parent, offset=np.zeros(3)))
+    end_site = None
+    while True:
+        tok, ln = tk.next(f"'}}' closing joint {name!r} (opened on line {keyword_line})")
+        up = tok.upper()
+        if tok == "}":
+            break
+        if up == "OFFSET":
+            offset = tk.floats(3, f"OFFSET of joint {name!r}")
+        elif up == "CHANNELS":
+            ntok, nln = tk.next("channel count")
+            try:
+                n = int(ntok)
+                if not 0 <= n <= 6:
+                    raise ValueError
+            except ValueError:
+                raise BVHError(path, nln, f"joint {name!r}: CHANNELS count {ntok!r} is not an integer 0..6") from None
+            chans = []
+            for _ in range(n):
+                c, cln = tk.next(f"{n} channel names for joint {name!r}")
+                canon = _CHANNEL_CANON.get(c.lower())
+                if canon is None:
+                    raise BVHError(path, cln, f"joint {name!r}: unknown channel name {c!r}; expected one of "
+                                              f"{', '.join(CHANNEL_NAMES)}")
+                if canon in chans:
+                    raise BVHError(path, cln, f"joint {name!r}: channel {canon} listed twice")
+                chans.append(canon)
+            channels = tuple(chans)
+        elif up in ("JOINT", "ROOT"):
+            if up == "ROOT":
+                raise BVHError(path, ln, f"ROOT inside joint {name!r}: missing '}}' before it? "
+                                         "(only one ROOT hierarchy is supported)")
+            parts = tk.rest_of_line(ln)
+            if not parts:
+                raise BVHError(path, ln, "JOINT without a name")
+            joints[me].channels = channels  # channels come before children in valid files
+            _parse_joint(tk, joints, me, ln, " ".join(parts))
+        elif up == "END":
+            site, sln = tk.next("'Site' after 'End'")
+            if site.upper() != "SITE":
+                raise BVHError(path, sln, f"expected 'End Site', found 'End {site}'")
+            b, bln = tk.next("'{' after End Site")
+            if b != "{":
+                raise BVHError(path, bln, f"expected '{{' after End Site of joint {name!r}, found {b!r}")
+            o, oln = tk.next("OFFSET in End Site")
+            if o.upper() != "OFFSET":
+                raise BVHError(path, oln, f"expected OFFSET in End Site of joint {name!r}, found {o!r}")
+            end_site = tk.floats(3, f"End Site OFFSET of joint {name!r}")
+            c, cln = tk.next("'}' closing End Site")
+            if c != "}":
+                raise BVHError(path, cln, f"expected '}}' closing End Site of joint {name!r}, found {c!r}")
+        elif up == "MOTION":
+            raise BVHError(path, ln, f"unbalanced braces: MOTION reached while joint {name!r} "
+                                     f"(line {keyword_line}) is still open; expected '}}'")
+        else:
+            raise BVHError(path, ln, f"joint {name!r}: unexpected {tok!r}; expected OFFSET, CHANNELS, "
+                                     "JOINT, End Site or '}'")
+    if offset is None:
+        raise BVHError(path, keyword_line, f"joint {name!r} has no OFFSET")
+    joints[me].offset = offset
+    joints[me].channels = channels
+    joints[me].end_site = end_site
+
+
+def parse_bvh(text: str, path: str = "<bvh>") -> Bvh:
+    """Parse BVH text. Raises BVHError (file, line, what was expected) on malformed input."""
+    lines = text.splitlines()
+    n = len(lines)
+    k = 0
+    while k < n and not lines[k].strip():
+        k += 1
+    if k >= n:
+        raise BVHError(path, None, "empty file; expected 'HIERARCHY'")
+    if lines[k].strip().upper() != "HIERARCHY":
+        raise BVHError(path, k + 1, f"expected 'HIERARCHY' as the first line, found {lines[k].strip()[:40]!r}")
+    motion_line = None
+    for m in range(k + 1, n):
+        if lines[m].strip().upper().startswith("MOTION"):
+            motion_line = m
+            break
+    stop = motion_line if motion_line is not None else n
+    tk = _Tokens(path, lines, k + 1, stop)
+    joints: list[BvhJoint] = []
+    tok = tk.next("ROOT")
+    if tok[0].upper() != "ROOT":
+        raise BVHError(path, tok[1], f"expected ROOT, found {tok[0]!r}")
+    parts = tk.rest_of_line(tok[1])
+    if not parts:
+        raise BVHError(path, tok[1], "ROOT without a name")
+    _parse_joint(tk, joints, -1, tok[1], " ".join(parts))
+    extra = tk.peek()
+    if extra is not None:
+        if extra[0] == "}":
+            raise BVHError(path, extra[1], "unbalanced braces: '}' with no open joint")
+        raise BVHError(path, extra[1], f"unexpected {extra[0]!r} after the ROOT hierarchy; "
+                                       "expected MOTION (only one ROOT is supported)")
+    if motion_line is None:
+        raise BVHError(path, n, "no MOTION section; expected 'MOTION' after the hierarchy")
+
+    # MOTION header
+    def header(idx: int, key: str) -> tuple[str, int]:
+        while idx < n and not lines[idx].strip():
+            idx += 1
+        if idx >= n:
+            raise BVHError(path, n, f"truncated MOTION section: missing '{key}' line")
+        s = lines[idx].strip()
+        if not s.lower().startswith(key.lower()):
+            raise BVHError(path, idx + 1, f"missing '{key}': expected a line '{key} <value>', found {s[:40]!r}")
+        return s[len(key):].strip(), idx
+
+    v, i_frames = header(motion_line + 1, "Frames:")
+    try:
+        num_frames = int(v)
+        if num_frames < 0:
+            raise ValueError
+    except ValueError:
+        raise BVHError(path, i_frames + 1, f"Frames: {v!r} is not a non-negative integer") from None
+    v, i_ft = header(i_frames + 1, "Frame Time:")
+    try:
+        frame_time = float(v)
+    except ValueError:
+        raise BVHError(path, i_ft + 1, f"Frame Time: {v!r} is not a number (seconds per frame)") from None
+    if not frame_time > 0 or not np.isfinite(frame_time):
+        raise BVHError(path, i_ft + 1, f"Frame Time: {v!r} must be a positive number of seconds")
+
+    nchan = sum(len(j.channels) for j in joints)
+    data_lines: list[tuple[int, list[str]]] = []
+    for m in range(i_ft + 1, n):
+        toks = lines[m].split()
+        if not toks:
+            continue
+        if len(data_lines) == num_frames:
+            raise BVHError(path, m + 1, f"more frame lines than 'Frames: {num_frames}' (line {i_frames + 1}) "
+                                        "declares")
+        if len(toks) != nchan:
+            raise BVHError(path, m + 1, f"frame {len(data_lines) + 1} has {len(toks)} values; expected {nchan} "
+                                        f"(one per channel of the hierarchy)")
+        data_lines.append((m + 1, toks))
+    if len(data_lines) < num_frames:
+        raise BVHError(path, n, f"truncated MOTION section: 'Frames: {num_frames}' (line {i_frames + 1}) but "
+                                f"only {len(data_lines)} frame lines found")
+    flat = [t for _, toks in data_lines for t in toks]
+    try:
+        motion = np.array(flat, dtype=float).reshape(num_frames, nchan)
+    except ValueError:
+        for ln, toks in data_lines:
+            for c, t in enumerate(toks):
+                try:
+                    float(t)
+                except ValueError:
+                    raise BVHError(path, ln, f"non-numeric value {t!r} in column {c + 1}; expected a number") from None
+        raise
+    if not np.all(np.isfinite(motion)):
+        r, c = np.argwhere(~np.isfinite(motion))[0]
+        raise BVHError(path, data_lines[r][0], f"value {data_lines[r][1][c]!r} in column {c + 1} is not finite")
+    return Bvh(joints=joints, frame_time_s=frame_time, motion=motion, path=path)
+
+
+def read_bvh(path: str | os.PathLike) -> Bvh:
+    """Read a BVH file. Raises BVHError on malformed input, FileNotFoundError if missing."""
+    path = os.fspath(path)
+    try:
+        with open(path, encoding="utf-8-sig", errors="strict") as fh:
+            text = fh.read()
+    except UnicodeDecodeError as e:
+        raise BVHError(path, None, f"not a text file ({e.reason} at byte {e.start}); expected BVH text") from None
+    return parse_bvh(text, path)
+
+
+# ----------------------------------------------------------------------------------------------
+# writing
+
+
+def _fmt(v) -> str:
+    return format(float(v), ".10g")
+
+
+def format_bvh(bvh: Bvh, precision: int = 10) -> str:
+    """BVH text of `bvh` (values with `precision` significant digits; 10 keeps angles to 1e-7 deg)."""
+    out = ["HIERARCHY"]
+    order: list[int] = []
+    kids: dict[int, list[int]] = {}
+    for i, j in enumerate(bvh.joints):
+        kids.setdefault(j.parent, []).append(i)
+
+    def vec(v):
+        return " ".join(format(float(x), f".{precision}g") for x in v)
+
+    def emit(i: int, depth: int):
+        j = bvh.joints[i]
+        order.append(i)
+        ind = "  " * depth
+        out.append(f"{ind}{'ROOT' if j.parent < 0 else 'JOINT'} {j.name}")
+        out.append(f"{ind}{{")
+        out.append(f"{ind}  OFFSET {vec(j.offset)}")
+        if j.channels or j.parent < 0:
+            out.append(f"{ind}  CHANNELS {len(j.channels)}" + "".join(" " + c for c in j.channels))
+        for c in kids.get(i, []):
+            emit(c, depth + 1)
+        if j.end_site is not None:
+            out.append(f"{ind}  End Site")
+            out.append(f"{ind}  {{")
+            out.append(f"{ind}    OFFSET {vec(j.end_site)}")
+            out.append(f"{ind}  }}")
+        out.append(f"{ind}}}")
+
+    roots = kids.get(-1, [])
+    if len(roots) != 1:
+        raise ValueError(f"a BVH needs exactly one root joint, got {len(roots)}")
+    emit(roots[0], 0)
+    out.append("MOTION")
+    out.append(f"Frames: {bvh.num_frames}")
+    out.append(f"Frame Time: {format(bvh.frame_time_s, '.10g')}")
+    fmt = f"%.{precision}g"
+    cols = np.concatenate([np.arange(bvh.num_channels)[bvh.channel_columns(i)] for i in order]).astype(int) \
+        if bvh.num_channels else np.zeros(0, dtype=int)
+    body = "\n".join(" ".join(fmt % x for x in row) for row in bvh.motion[:, cols])
+    return "\n".join(out) + "\n" + body + ("\n" if body else "")
+
+
+def write_bvh(path: str | os.PathLike, bvh: Bvh, precision: int = 10) -> None:
+    """Write `bvh` to `path` (creating parent folders). See `format_bvh`."""
+    path = os.fspath(path)
+    d = os.path.dirname(path)
+    if d:
+        os.makedirs(d, exist_ok=True)
+    with open(path, "w", encoding="utf-8", newline="\n") as fh:
+        fh.write(format_bvh(bvh, precision))
+
+
+def trajectory_to_bvh(traj, path: str | os.PathLike, precision: int = 10) -> Bvh:
+    """Write a ReferenceTrajectory as a BVH on the humanoid's own skeleton (see retarget.py)."""
+    from .retarget import trajectory_to_bvh as _impl
+
+    return _impl(traj, path, precision=precision)

@@ -1,0 +1,242 @@
+"""The HTML report: one self-contained page built from a results directory.
+
+    build_report(results_dir, out_html=None, extra_sections=None) -> Path
+
+writes `out_html` (default RESULTS_DIR/report.html) and, beside it, a folder
+`<stem>_files/` holding every figure as PNG and SVG and the tables as CSV. The page embeds the
+PNGs as base64 data URIs and inlines its CSS: it makes no network request and can be mailed.
+
+`extra_sections` is a list of (title, html) placed first (the thesis comparison uses it); the
+html is inserted as is, so the caller escapes what it builds.
+"""
+from __future__ import annotations
+
+import base64
+import datetime as _dt
+import html as _html
+import json
+import math
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import jinja2
+import pandas as pd
+from markupsafe import Markup
+
+from .. import __version__
+from . import plots as P
+from . import tables as T
+from .results import KEY, load_results
+
+TOP_RANKED = 8  # rows of the compensation ranking shown per experiment (all go to the CSV)
+TOP_COMPENSATORS = 4  # compensating muscles drawn in the trace figures
+
+
+@dataclass
+class ReportOutput:
+    """What build_report wrote, for the CLI's --json and for tests."""
+
+    html: Path
+    files_dir: Path
+    figures: list[P.Plot]
+    tables: dict[str, Path]
+    summary: dict = field(default_factory=dict)
+
+
+def _fmt(value, digits: int = 3) -> str:
+    if value is None:
+        return "—"
+    if isinstance(value, bool):
+        return "yes" if value else ""
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "—"
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def table_html(df: pd.DataFrame, classes: str = "", digits: int = 3,
+               numeric: set[str] | None = None) -> Markup:
+    """A plain escaped <table>; numbers right-aligned."""
+    numeric = numeric or {c for c in df.columns if pd.api.types.is_numeric_dtype(df[c])
+                          and not pd.api.types.is_bool_dtype(df[c])}
+    head = "".join(f"<th>{_html.escape(str(c))}</th>" for c in df.columns)
+    rows = []
+    for rec in df.itertuples(index=False):
+        cells = []
+        for col, v in zip(df.columns, rec):
+            cls = ' class="num"' if col in numeric else ""
+            cells.append(f"<td{cls}>{_html.escape(_fmt(v, digits))}</td>")
+        rows.append("<tr>" + "".join(cells) + "</tr>")
+    return Markup(f'<div class="tablewrap"><table class="{classes}"><thead><tr>{head}</tr></thead>'
+                  f'<tbody>{"".join(rows)}</tbody></table></div>')
+
+
+def _embed(plot: P.Plot, rel_dir: str) -> dict:
+    data = base64.b64encode(plot.png.read_bytes()).decode("ascii")
+    from PIL import Image
+
+    with Image.open(plot.png) as im:
+        width, height = im.size
+    return {"title": plot.title, "caption": plot.caption, "src": f"data:image/png;base64,{data}",
+            "width": width, "height": height, "id": plot.name,
+            "png_href": f"{rel_dir}/{plot.png.name}", "svg_href": f"{rel_dir}/{plot.svg.name}"}
+
+
+def _manifest_facts(manifest: dict) -> list[tuple[str, str]]:
+    keys = [("deficit version", ("deficit_version", "version")),
+            ("git commit", ("git_commit", "commit")),
+            ("started", ("start_time", "start", "started_at")),
+            ("finished", ("end_time", "end", "finished_at")),
+            ("seeds", ("seeds",))]
+    facts = []
+    for label, names in keys:
+        for n in names:
+            if n in manifest:
+                v = manifest[n]
+                facts.append((label, v if isinstance(v, str) else json.dumps(v)))
+                break
+    return facts
+
+
+def _template() -> jinja2.Template:
+    folder = resources.files("deficit.report") / "templates"
+    env = jinja2.Environment(
+        loader=jinja2.FileSystemLoader(str(folder)), autoescape=True,
+        undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True,
+    )
+    return env.get_template("report.html.j2")
+
+
+def render_report(results_dir: str | Path, out_html: str | Path | None = None,
+                  extra_sections: list[tuple[str, str]] | None = None,
+                  rule: str = "all") -> ReportOutput:
+    """Build the report; see the module docstring. Never simulates."""
+    results = load_results(results_dir)
+    out = Path(out_html) if out_html is not None else results.root / "report.html"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    files_dir = out.parent / f"{out.stem}_files"
+    files_dir.mkdir(exist_ok=True)
+    rel_dir = files_dir.name
+
+    ep = results.episodes
+    levels = results.levels
+    tol, tol_source = T.tolerance_table(results, rule=rule)
+    summary = T.level_summary(ep)
+    deltas, comp_unit = T.compensation_deltas(results)
+    ranking = T.compensation_ranking(deltas)
+    failures = T.failure_table(ep)
+
+    tables_written = {
+        "tolerance": files_dir / "tolerance_table.csv",
+        "compensation_ranking": files_dir / "compensation_ranking.csv",
+        "level_summary": files_dir / "level_summary.csv",
+    }
+    tol.to_csv(tables_written["tolerance"], index=False)
+    ranking.to_csv(tables_written["compensation_ranking"], index=False)
+    summary.to_csv(tables_written["level_summary"], index=False)
+
+    figures: list[P.Plot] = []
+    motions = []
+    for motion in results.motions:
+        m_levels = sorted(ep[ep["motion"] == motion]["level"].unique(), reverse=True)
+        m_tol = tol[tol["motion"] == motion]
+        overview = [P.success_heatmap(summary, motion, m_levels, files_dir),
+                    P.survival_curves(summary, motion, m_levels, files_dir)]
+        cost = P.cost_curves(summary, motion, m_levels, files_dir)
+        experiments = []
+        for _, row in m_tol.iterrows():
+            target, side = row["target"], row["side"]
+            comp = T.top_compensators(ranking, motion, target, side, TOP_COMPENSATORS) \
+                if comp_unit == "muscle" else []
+            trace_plots = P.activation_traces(results, motion, target, side, row, comp, files_dir)
+            figures.extend(trace_plots)
+            r = ranking[(ranking["motion"] == motion) & (ranking["target"] == target)
+                        & (ranking["side"] == side)]
+            r = r[(r["rise"] > 1e-6) | r["weakened"].astype(bool)].head(TOP_RANKED)
+            shown = r.drop(columns=KEY + ["seeds"]).rename(columns={
+                "baseline_mean": "mean at 100%", "rise": "rise", "rise_pct": "rise %",
+                "at_level": "at level", "weakened": "weakened"})
+            shown = shown.rename(columns={c: f"Δ {T.level_label(float(c[6:]))}"
+                                          for c in shown.columns if c.startswith("delta_")})
+            if "at level" in shown.columns:
+                shown["at level"] = shown["at level"].map(T.level_label)
+            experiments.append({
+                "id": P.slug(f"{motion}__{target}__{side}"),
+                "label": P.experiment_label(target, side, 200),
+                "ranking": table_html(shown) if len(shown) else None,
+                "figures": [_embed(p, rel_dir) for p in trace_plots],
+            })
+        figures.extend(overview)
+        if cost is not None:
+            figures.append(cost)
+        m_fail = failures[failures["motion"] == motion].drop(columns=["motion"])
+        if len(m_fail):
+            m_fail = m_fail.assign(level=m_fail["level"].map(T.level_label))
+        motions.append({
+            "name": motion, "id": P.slug(motion),
+            "n_episodes": int((ep["motion"] == motion).sum()),
+            "tolerance": table_html(T.tolerance_display(m_tol, m_levels)),
+            "overview": [_embed(p, rel_dir) for p in overview],
+            "cost": _embed(cost, rel_dir) if cost is not None else None,
+            "experiments": experiments,
+            "failures": table_html(m_fail, digits=2) if len(m_fail) else None,
+        })
+
+    # figures of an earlier report into the same folder that this one did not redraw
+    current = {p.png.name for p in figures} | {p.svg.name for p in figures}
+    for stale in list(files_dir.glob("*.png")) + list(files_dir.glob("*.svg")):
+        if stale.name not in current:
+            stale.unlink()
+
+    groups = results.groups()
+    groups_df = pd.DataFrame({"group": list(groups), "muscles": [", ".join(m) for m in groups.values()]})
+    warnings = list(dict.fromkeys(results.warnings))
+    manifest_json = json.dumps(results.manifest, indent=2, sort_keys=True, default=str)
+    status = "in progress" if results.in_progress else "complete"
+    context = {
+        "title": f"deficit report — {results.root.resolve().name}",
+        "results_dir": str(results.root.resolve()),
+        "generated": _dt.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z"),
+        "report_version": __version__,
+        "status": status,
+        "n_episodes": len(ep),
+        "n_planned": results.manifest.get("episodes") if isinstance(results.manifest.get("episodes"), int) else None,
+        "n_experiments": len(tol),
+        "seeds": sorted(int(s) for s in ep["seed"].unique()),
+        "levels": [T.level_label(lv) for lv in levels],
+        "tol_source": tol_source,
+        "comp_unit": comp_unit,
+        "extra_sections": [{"title": t, "id": f"extra-{i}", "html": Markup(h)}
+                           for i, (t, h) in enumerate(extra_sections or [])],
+        "motions": motions,
+        "groups": table_html(groups_df) if len(groups_df) else None,
+        "warnings": warnings,
+        "manifest_facts": _manifest_facts(results.manifest),
+        "manifest_json": manifest_json,
+        "files_dir": rel_dir,
+    }
+    out.write_text(_template().render(**context), encoding="utf-8")
+
+    report_summary = {
+        "report": str(out), "files_dir": str(files_dir), "status": status,
+        "episodes": len(ep), "experiments": len(tol), "tolerance_source": tol_source,
+        "figures": [{"name": p.name, "png": str(p.png), "svg": str(p.svg)} for p in figures],
+        "tables": {k: str(v) for k, v in tables_written.items()},
+        "tolerance": json.loads(tol[KEY + ["seeds", "tolerated_level", "first_failing_level",
+                                           "incomplete"]].to_json(orient="records")),
+        "warnings": warnings,
+    }
+    return ReportOutput(out, files_dir, figures, tables_written, report_summary)
+
+
+def build_report(results_dir: str | Path, out_html: str | Path | None = None,
+                 extra_sections: list[tuple[str, str]] | None = None) -> Path:
+    """Write the HTML report of a results directory; returns the page's path.
+
+    results_dir: a sweep's output (complete or in progress). out_html: default
+    RESULTS_DIR/report.html; figures and CSV tables go to <stem>_files/ beside it.
+    extra_sections: (title, html) pairs shown first, html inserted unescaped.
+    """
+    return render_report(results_dir, out_html, extra_sections).html

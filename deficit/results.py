@@ -1,0 +1,495 @@
+"""Episode data types, the result schema, and crash-safe file writes.
+
+`EpisodeConfig` is everything one episode needs; `deficit.sim.run_episode(config)` returns an
+`EpisodeResult`. The sweep turns each result into one row of `episodes.parquet`/`episodes.csv`
+(`result_to_row`) and one `traces/<episode_id>.parquet` file (`write_traces`).
+
+Every file is written through `atomic_write_bytes` (temporary file in the same directory, fsync,
+`os.replace`), so a reader sees either the old complete file or the new complete file, never a
+partial one — also after SIGKILL. Temporary files start with "." and are never read.
+
+Result schema — Version History
+    1  first version: the columns in `EPISODE_COLUMNS` plus `act_mean__<group>` and
+       `act_peak__<group>` for every muscle group of the character; traces with `time_s`,
+       `phase` and one float32 activation column per muscle.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+RESULT_SCHEMA_VERSION = 1
+
+
+def _file_mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+FILE_MODE = _file_mode()  # what open() would give; mkstemp alone would make files 0600
+
+SIDES = ("left", "right", "both")
+
+# Per-episode columns, in file order; the per-group activation columns follow them.
+EPISODE_COLUMNS: tuple[str, ...] = (
+    "episode_id",
+    "motion",
+    "target",
+    "muscles",
+    "side",
+    "level",
+    "seed",
+    "survived_frames",
+    "clip_frames",
+    "survived",
+    "achieved",
+    "success",
+    "fall_reason",
+    "fall_time_s",
+    "tracking_error_rad",
+    "ee_deviation_m",
+    "pelvis_deviation_m",
+    "effort",
+    "torque_shortfall",
+    "wall_time_s",
+    "sim_time_s",
+)
+INT_COLUMNS = ("seed", "survived_frames", "clip_frames")
+BOOL_COLUMNS = ("survived", "achieved", "success")
+STR_COLUMNS = ("episode_id", "motion", "target", "muscles", "side", "fall_reason")
+ACT_MEAN_PREFIX = "act_mean__"
+ACT_PEAK_PREFIX = "act_peak__"
+MUSCLE_SEPARATOR = ";"  # in the `muscles` column
+TOGETHER_SEPARATOR = "+"  # in the `target` label of muscles weakened together
+
+# Fall reasons the sweep itself assigns (the simulation assigns the others).
+REASON_DIVERGED = "diverged"
+REASON_ERROR_PREFIX = "error:"
+
+
+# --------------------------------------------------------------------------------------------
+# Episode configuration
+
+
+@dataclass
+class EpisodeConfig:
+    """Everything one episode needs; its `episode_id()` names its result files.
+
+    model              character name for `deficit.model.load_character`
+    motion             built-in clip name ("walk", "balance", "jumping_jack") or a clip path
+    policy             checkpoint path, or None for the motion's default policy
+    strength           muscle name -> force scale in [0, 1] (scales f0); muscles not listed are
+                       at full strength. The sweep fills it with the weakened muscles at `level`.
+    target             label of what is weakened (group/muscle name; "a+b" for several at once)
+    side               "left" | "right" | "both": which side(s) of the target are weakened
+    level              strength scale of the weakened muscles, in [0, 1]
+    seed               seeds the episode's random initial perturbation (SeedSequence/PCG64)
+    duration_s         simulated time, s; None = the clip's length + `hold_s` (walk: the
+                       motion's default duration)
+    hold_s             s of holding the last pose after a non-looping clip, when duration is None
+    fall_height_m      a fall is the pelvis lower than this, m; None = the character's default
+    success_frames     frames (at the clip's rate) to survive and achieve for success;
+                       None = the whole episode
+    ee_tolerance_m     "achieved" needs mean end-effector deviation relative to the pelvis <= this
+    pelvis_tolerance_m "achieved" needs the pelvis within this distance of the reference
+    keep_passive_force True: a deficit scales active force only (default scales f0, hence also
+                       the passive force, as OpenSim and MASS do)
+    options            further settings passed to the simulation (str -> JSON value); part of
+                       the episode id
+    """
+
+    motion: str = "walk"
+    model: str = "humanoid"
+    policy: str | None = None
+    strength: dict[str, float] = field(default_factory=dict)
+    target: str = ""
+    side: str = "both"
+    level: float = 1.0
+    seed: int = 0
+    duration_s: float | None = None
+    hold_s: float = 1.0
+    fall_height_m: float | None = None
+    success_frames: int | None = None
+    ee_tolerance_m: float = 0.3
+    pelvis_tolerance_m: float = 0.5
+    keep_passive_force: bool = False
+    options: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.side not in SIDES:
+            raise ValueError(f"side: {self.side!r} is not one of {', '.join(SIDES)}")
+        if not (0.0 <= float(self.level) <= 1.0):
+            raise ValueError(f"level: {self.level} is outside [0, 1]")
+        for name, s in self.strength.items():
+            if not (0.0 <= float(s) <= 1.0) or math.isnan(float(s)):
+                raise ValueError(f"strength[{name!r}]: {s} is outside [0, 1]")
+
+    @property
+    def muscles(self) -> list[str]:
+        """The weakened muscles (the keys of `strength`, in the order given)."""
+        return list(self.strength)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-compatible dict (the resolved config); `from_dict` inverts it."""
+        d = dataclasses.asdict(self)
+        d["level"] = float(self.level)
+        d["seed"] = int(self.seed)
+        d["strength"] = {str(k): float(v) for k, v in self.strength.items()}
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "EpisodeConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"EpisodeConfig: unknown fields {sorted(unknown)}")
+        return cls(**{k: (dict(v) if isinstance(v, Mapping) else v) for k, v in d.items()})
+
+    def episode_id(self) -> str:
+        """Stable short hash (16 hex digits) of the resolved config.
+
+        Key order of `strength`/`options` does not matter; every other field does."""
+        return stable_hash(self.to_dict())[:16]
+
+
+def canonical_json(obj: Any) -> str:
+    """JSON with sorted keys and no whitespace: the input of every hash we store."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=True, default=str)
+
+
+def stable_hash(obj: Any) -> str:
+    return hashlib.sha256(canonical_json(obj).encode("utf-8")).hexdigest()
+
+
+# --------------------------------------------------------------------------------------------
+# Episode result
+
+
+@dataclass
+class EpisodeTraces:
+    """Per-step recordings of one episode.
+
+    time_s        (N,) float64, s since the episode start
+    phase         (N,) float64 in [0, 1), the clip phase (gait phase for walk)
+    activations   (N, M) float32 in [0, 1], columns in `muscle_names` order
+    muscle_names  M names, exactly as in the character's muscle set
+    """
+
+    time_s: np.ndarray
+    phase: np.ndarray
+    activations: np.ndarray
+    muscle_names: list[str]
+
+    def __post_init__(self) -> None:
+        self.time_s = np.asarray(self.time_s, dtype=np.float64).reshape(-1)
+        self.phase = np.asarray(self.phase, dtype=np.float64).reshape(-1)
+        self.activations = np.asarray(self.activations, dtype=np.float32)
+        self.muscle_names = [str(m) for m in self.muscle_names]
+        n = self.time_s.shape[0]
+        if self.activations.ndim != 2 or self.activations.shape != (n, len(self.muscle_names)):
+            raise ValueError(
+                f"traces: activations shape {self.activations.shape} != (N={n}, M={len(self.muscle_names)})"
+            )
+        if self.phase.shape != (n,):
+            raise ValueError(f"traces: phase shape {self.phase.shape} != ({n},)")
+        if len(set(self.muscle_names)) != len(self.muscle_names):
+            raise ValueError("traces: duplicate muscle names")
+
+    def is_finite(self) -> bool:
+        return bool(np.isfinite(self.activations).all() and np.isfinite(self.time_s).all())
+
+
+@dataclass
+class EpisodeResult:
+    """The outcome of one episode: one row of episodes.parquet plus optional traces.
+
+    Identity (copied from the config; `for_config` fills them):
+        episode_id, motion, target, muscles (weakened, list), side, level, seed
+    Outcome:
+        survived_frames     frames survived, at the clip's frame rate
+        clip_frames         frames of the episode at the clip's rate (the success requirement
+                            when the config's success_frames is None)
+        survived            no body other than the feet touched the ground and the pelvis stayed
+                            above fall_height_m, to the end
+        achieved            tracking stayed within tolerance (ee/pelvis), to the end
+        success             survived and achieved to the end
+        fall_reason         '' | 'body_contact:<body>' | 'pelvis_low' | 'tracking_lost' |
+                            'diverged' | 'error:<ExceptionType>' | ...
+        fall_time_s         simulated s of the first failure; NaN if none
+    Measures (means over the simulated part of the episode):
+        tracking_error_rad  mean joint-angle tracking error, rad
+        ee_deviation_m      mean end-effector deviation relative to the pelvis, m
+        pelvis_deviation_m  mean pelvis distance from the reference, m
+        effort              sum over muscles and steps of a^2 dt, s
+        torque_shortfall    RMS over steps of |tau_desired - tau_realized| / |tau_desired|, dimensionless
+        wall_time_s         wall-clock s spent in the episode
+        sim_time_s          simulated s
+        group_activation    group -> {"mean": mean over time and the group's muscles (all
+                            sides), "peak": max over time and those muscles}
+    traces: EpisodeTraces or None (run_episode(..., traces=False))
+    """
+
+    episode_id: str = ""
+    motion: str = ""
+    target: str = ""
+    muscles: list[str] = field(default_factory=list)
+    side: str = "both"
+    level: float = 1.0
+    seed: int = 0
+    survived_frames: int = 0
+    clip_frames: int = 0
+    survived: bool = False
+    achieved: bool = False
+    success: bool = False
+    fall_reason: str = ""
+    fall_time_s: float = math.nan
+    tracking_error_rad: float = math.nan
+    ee_deviation_m: float = math.nan
+    pelvis_deviation_m: float = math.nan
+    effort: float = math.nan
+    torque_shortfall: float = math.nan
+    wall_time_s: float = math.nan
+    sim_time_s: float = 0.0
+    group_activation: dict[str, dict[str, float]] = field(default_factory=dict)
+    traces: EpisodeTraces | None = None
+
+    @classmethod
+    def for_config(cls, config: EpisodeConfig, **measures: Any) -> "EpisodeResult":
+        """A result whose identity fields come from `config`; `measures` fill the rest."""
+        r = cls(**measures)
+        r.set_identity(config)
+        return r
+
+    def set_identity(self, config: EpisodeConfig) -> None:
+        self.episode_id = config.episode_id()
+        self.motion = config.motion
+        self.target = config.target
+        self.muscles = config.muscles
+        self.side = config.side
+        self.level = float(config.level)
+        self.seed = int(config.seed)
+
+    def summary_dict(self) -> dict[str, Any]:
+        """JSON-compatible dict of everything but the traces."""
+        d = {c: getattr(self, c) for c in EPISODE_COLUMNS}
+        d["muscles"] = list(self.muscles)
+        d["group_activation"] = {g: dict(v) for g, v in self.group_activation.items()}
+        return d
+
+
+def failure_result(config: EpisodeConfig, reason: str, *, wall_time_s: float = math.nan) -> EpisodeResult:
+    """The row recorded for an episode that raised or diverged: a failure with `reason`."""
+    return EpisodeResult.for_config(
+        config,
+        fall_reason=reason,
+        fall_time_s=math.nan,
+        wall_time_s=wall_time_s,
+    )
+
+
+def group_activation_from_traces(
+    traces: EpisodeTraces, groups_full: Mapping[str, Sequence[str]]
+) -> dict[str, dict[str, float]]:
+    """Mean and peak activation per group from traces.
+
+    groups_full: group -> full muscle names (all sides). A group none of whose muscles are in
+    the traces gets NaN."""
+    index = {m: i for i, m in enumerate(traces.muscle_names)}
+    out: dict[str, dict[str, float]] = {}
+    for g, names in groups_full.items():
+        cols = [index[m] for m in names if m in index]
+        if not cols or traces.activations.shape[0] == 0:
+            out[g] = {"mean": math.nan, "peak": math.nan}
+            continue
+        a = traces.activations[:, cols]
+        out[g] = {"mean": float(a.mean()), "peak": float(a.max())}
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Rows
+
+
+def episode_columns(groups: Iterable[str]) -> list[str]:
+    cols = list(EPISODE_COLUMNS)
+    for g in groups:
+        cols += [ACT_MEAN_PREFIX + g, ACT_PEAK_PREFIX + g]
+    return cols
+
+
+def _float(x: Any) -> float:
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def result_to_row(result: EpisodeResult, groups: Iterable[str]) -> dict[str, Any]:
+    """One row of episodes.parquet: every column of `episode_columns(groups)`.
+
+    Groups missing from `result.group_activation` get NaN."""
+    row: dict[str, Any] = {}
+    for c in EPISODE_COLUMNS:
+        v = getattr(result, c)
+        if c == "muscles":
+            v = MUSCLE_SEPARATOR.join(v) if not isinstance(v, str) else v
+        elif c in INT_COLUMNS:
+            v = int(v)
+        elif c in BOOL_COLUMNS:
+            v = bool(v)
+        elif c in STR_COLUMNS:
+            v = str(v)
+        else:
+            v = _float(v)
+        row[c] = v
+    for g in groups:
+        ga = result.group_activation.get(g, {})
+        row[ACT_MEAN_PREFIX + g] = _float(ga.get("mean", math.nan))
+        row[ACT_PEAK_PREFIX + g] = _float(ga.get("peak", math.nan))
+    return row
+
+
+def numeric_fields_finite(result: EpisodeResult) -> bool:
+    """False when a measure that every finished episode has is NaN/inf (a diverged run)."""
+    for c in ("effort", "sim_time_s"):
+        v = _float(getattr(result, c))
+        if not math.isfinite(v):
+            return False
+    for g in result.group_activation.values():
+        for v in g.values():
+            if math.isinf(_float(v)):
+                return False
+    return True
+
+
+def rows_to_frame(rows: Sequence[Mapping[str, Any]], groups: Iterable[str]):
+    """A pandas DataFrame with the schema's column order and dtypes."""
+    import pandas as pd
+
+    cols = episode_columns(groups)
+    df = pd.DataFrame(list(rows), columns=cols)
+    for c in INT_COLUMNS:
+        df[c] = df[c].astype("int64")
+    for c in BOOL_COLUMNS:
+        df[c] = df[c].astype("bool")
+    for c in STR_COLUMNS:
+        df[c] = df[c].astype("object").fillna("").astype(str)
+    for c in cols:
+        if c not in INT_COLUMNS and c not in BOOL_COLUMNS and c not in STR_COLUMNS:
+            df[c] = df[c].astype("float64")
+    return df
+
+
+# --------------------------------------------------------------------------------------------
+# Atomic writes
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write `data` to `path` so that no reader ever sees a partial file.
+
+    The temporary file lives in the same directory (os.replace is atomic only within one file
+    system) and starts with "." so directory scans skip it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            os.fchmod(f.fileno(), FILE_MODE)
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False, allow_nan=True, default=str) + "\n")
+
+
+def atomic_write_csv(path: str | os.PathLike, df) -> None:
+    atomic_write_text(path, df.to_csv(index=False, na_rep="NaN"))
+
+
+def atomic_write_parquet(path: str | os.PathLike, table_or_df) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = table_or_df
+    if not isinstance(table, pa.Table):
+        table = pa.Table.from_pandas(table_or_df, preserve_index=False)
+    buf = io.BytesIO()
+    pq.write_table(table, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def remove_temp_files(directory: str | os.PathLike) -> int:
+    """Delete temporary files left by a killed writer; returns how many."""
+    n = 0
+    d = Path(directory)
+    if not d.is_dir():
+        return 0
+    for p in d.iterdir():
+        if p.name.startswith(".") and p.name.endswith(".tmp") and p.is_file():
+            p.unlink(missing_ok=True)
+            n += 1
+    return n
+
+
+# --------------------------------------------------------------------------------------------
+# Traces
+
+
+def traces_table(traces: EpisodeTraces, episode_id: str = ""):
+    """pyarrow Table: time_s, phase, then one float32 column per muscle."""
+    import pyarrow as pa
+
+    arrays = [pa.array(traces.time_s, pa.float64()), pa.array(traces.phase, pa.float64())]
+    names = ["time_s", "phase"]
+    for j, m in enumerate(traces.muscle_names):
+        if m in ("time_s", "phase"):
+            raise ValueError(f"traces: muscle named {m!r} clashes with a trace column")
+        arrays.append(pa.array(np.ascontiguousarray(traces.activations[:, j]), pa.float32()))
+        names.append(m)
+    meta = {b"deficit.episode_id": episode_id.encode(), b"deficit.schema": str(RESULT_SCHEMA_VERSION).encode()}
+    return pa.Table.from_arrays(arrays, names=names).replace_schema_metadata(meta)
+
+
+def write_traces(path: str | os.PathLike, traces: EpisodeTraces, episode_id: str = "") -> None:
+    atomic_write_parquet(path, traces_table(traces, episode_id))
+
+
+def read_traces(path: str | os.PathLike) -> EpisodeTraces:
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(path)
+    names = [n for n in t.column_names if n not in ("time_s", "phase")]
+    if names:
+        act = np.stack([t.column(n).to_numpy() for n in names], axis=1).astype(np.float32)
+    else:
+        act = np.zeros((t.num_rows, 0), np.float32)
+    return EpisodeTraces(
+        time_s=t.column("time_s").to_numpy(),
+        phase=t.column("phase").to_numpy(),
+        activations=act,
+        muscle_names=names,
+    )
