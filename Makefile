@@ -15,7 +15,7 @@ install:
 	  else echo "chromium not installed (needs root + apt-get): the browser test will skip"; fi; \
 	fi
 	@# compile the numba kernels once (cached beside the sources)
-	$(BIN)/python -c "import deficit._kernels as k, numpy as np; k.quats_to_rot(np.zeros((1,4)))"
+	$(BIN)/python -c "import deficit._kernels as k; k.warmup()"
 
 test:
 	$(BIN)/python -m pytest -q

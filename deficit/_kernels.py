@@ -325,3 +325,22 @@ def bounded_ridge(A, b, eps, lo, hi, a0, tol, max_iter):
         if dec <= 1e-9 * (1.0 + f):
             break
     return a, it
+
+
+def warmup() -> None:
+    """Compile (or load from numba's on-disk cache) every kernel once, in this process.
+
+    Called by `make install` and by the sweep before it starts workers, so parallel workers find the
+    cache ready instead of compiling (and writing the cache) at the same time.
+    """
+    from .control.coordinator import StaticOptimization
+    from .model import load_character
+
+    ch = load_character("humanoid")
+    layer = ch.muscle_layer()
+    pos = np.zeros((len(ch.spec.joints), 3))
+    quat = np.tile([0.0, 0.0, 0.0, 1.0], (len(ch.spec.joints), 1))
+    layer.step_fast(pos, quat, np.zeros(layer.M), 1 / 240)
+    G, length = layer.moment_arms_fast(pos, quat)
+    st = layer.muscle_state(length, 0.0)
+    StaticOptimization(layer.ndof, layer.M).solve(np.zeros(layer.ndof), G, st.active_capacity_n, st.passive_n)

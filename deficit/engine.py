@@ -16,7 +16,7 @@ from pybullet_utils.bullet_client import BulletClient  # noqa: E402
 
 from .fatigue import FirstOrderActivation, InstantActivation, ThreeCCrActivation
 from .model import Character
-from .model.humanoid import DEFAULT_SOLVER_ITERATIONS, DEFAULT_TIMESTEP_S, load_humanoid, make_world
+from .model.humanoid import DEFAULT_SOLVER_ITERATIONS, DEFAULT_TIMESTEP_S, make_world
 from .model.kinematics import link_frames_from_pybullet
 from .model.state import StateIO
 
@@ -30,7 +30,7 @@ class MuscleSim:
         with quiet_c_stdout():
             self.p = client or BulletClient(pybullet.DIRECT)
             self.plane = make_world(self.p, timestep_s, solver_iterations)
-            self.body = load_humanoid(self.p)
+            self.body = character.load(self.p)  # the humanoid, or a generated URDF (mass:PATH)
         self.timestep_s = timestep_s
         self.spec = character.spec
         self.io = StateIO(self.p, self.body, self.spec)

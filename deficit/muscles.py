@@ -104,7 +104,9 @@ class MuscleLayer:
                 li = link_index[body]
                 world = rest_pos[li] + local
                 entries = [(li, local, 1.0)]
-                if 0 < k < n - 1:
+                if m.blend is not None:
+                    entries = [(link_index[b], np.asarray(loc, dtype=float), float(w)) for b, loc, w in m.blend[k]]
+                elif 0 < k < n - 1 and k not in m.no_blend:
                     best = None
                     for j in blend_joints:
                         c = rest_pos[j.index]

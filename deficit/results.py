@@ -263,6 +263,7 @@ class EpisodeResult:
     sim_time_s: float = 0.0
     group_activation: dict[str, dict[str, float]] = field(default_factory=dict)
     traces: EpisodeTraces | None = None
+    cpu_time_s: float = math.nan  # CPU s of the episode's process (set by the sweep; not a column)
 
     @classmethod
     def for_config(cls, config: EpisodeConfig, **measures: Any) -> "EpisodeResult":

@@ -123,8 +123,11 @@ def build_policy(config: EpisodeConfig, character):
     return load_policy(config.policy, config.motion, character, config.options)
 
 
-def run_episode(config: EpisodeConfig, *, traces: bool = True) -> EpisodeResult:
-    """Simulate one episode and measure its outcome. Deterministic for a given config."""
+def run_episode(config: EpisodeConfig, *, traces: bool = True, frame_callback=None) -> EpisodeResult:
+    """Simulate one episode and measure its outcome. Deterministic for a given config.
+
+    frame_callback(sim, t_s, activation) is called at every recorded frame (30 Hz), e.g. to render.
+    """
     wall0 = time.perf_counter()
     character = load_character(config.model)
     policy = build_policy(config, character)
@@ -133,12 +136,12 @@ def run_episode(config: EpisodeConfig, *, traces: bool = True) -> EpisodeResult:
                     keep_passive=config.keep_passive_force,
                     activation_dynamics=str(config.options.get("activation_dynamics", DEFAULT_ACTIVATION_DYNAMICS)))
     try:
-        return _run(config, character, sim, policy, layer, coordinator, traces, wall0)
+        return _run(config, character, sim, policy, layer, coordinator, traces, wall0, frame_callback)
     finally:
         sim.close()
 
 
-def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0) -> EpisodeResult:
+def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0, frame_callback=None) -> EpisodeResult:
     rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(int(config.seed))))
     f0_scale = float(config.options.get("f0_scale", 1.0))  # calibration experiments only
     if f0_scale != 1.0:
@@ -200,6 +203,8 @@ def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0)
             ee, pel = recorder.measure(state, t1)
             if achieved_until is None and (ee > config.ee_tolerance_m or pel > config.pelvis_tolerance_m):
                 achieved_until = t1
+            if frame_callback is not None:
+                frame_callback(sim, t1, a)
             if want_traces:
                 times.append(t1)
                 phases.append(layer.phase(t1) if hasattr(layer, "phase") else policy.phase(t1))

@@ -31,7 +31,7 @@
 # values; the others cite their source (`source`). Character rule: f0_character = f0_n * (45.0 /
 # 61.4), i.e. force scales with body mass from the 61.4 kg adult of Lee et al. 2019 / MuscleVAE to
 # this 45 kg humanoid, so strength-to-weight is that of the adult; then a calibration factor (below,
-# 1.5) is applied, measured as the least that lets the healthy character perform the DeepMimic walk.
+# 2.0) is applied, measured as the least that lets the healthy character perform the DeepMimic walk.
 # Moment arms scale with the body's size through the landmarks.
 # Length normalizers (eq. 23 of the MuscleVAE supplementary): l_tnorm = 0.2 (tendon slack as a fraction
 # of rest length) and l_mtnorm = 1.0 (optimal fibre length as a fraction of rest length) unless given:
@@ -41,11 +41,13 @@ character: humanoid
 scaling:
   reference_mass_kg: 61.4
   # Calibration (measured, see README "Strength calibration"): with mass-scaled literature forces the
-  # character cannot realize the torques of the DeepMimic walk policy (trained with torque motors):
-  # with exact static optimization every step it fell after 1.5 s (x1.0) and 1.4-3.1 s (x1.25); at
-  # x1.5 it walks. All forces are therefore multiplied by this factor; deficit levels are relative
-  # to the calibrated f0.
-  calibration: 1.5
+  # character cannot realize the torques of the DeepMimic walk policy (trained with torque motors).
+  # 20 s walks at 240 Hz, exact static optimization every step, seeds as listed:
+  #   x1.0: fell at 1.5 s (seed 1); x1.25: fell at 1.4 and 3.1 s (seeds 1, 2);
+  #   x1.5: seeds 2, 3 walked 20 s, seed 1 fell at 2.0 s, seeds 4-6 fell at 1.7-6.2 s;
+  #   x2.0: seeds 1, 4, 6 walked 20 s (torque shortfall 5%).
+  # All forces are therefore multiplied by this factor; deficit levels are relative to the calibrated f0.
+  calibration: 2.0
   rule: "f0_character = f0_n * (45.0 / 61.4) * calibration"
 defaults:
   l_tnorm: 0.2
@@ -87,7 +89,9 @@ landmarks:
   femur_medial_proximal:   {body: right_hip, pos: [0.010, -0.120, -0.020]}
   femur_anterior_distal:   {body: right_hip, pos: [0.040, -0.330, 0.000]}
   iliotibial_tract:        {body: right_hip, pos: [0.000, -0.250, 0.055]}
-  patella:                 {body: right_hip, pos: [0.047, -0.400, 0.000]}
+  # the patella rides with the tibia (patellar ligament); anchors on it are kept on the shank
+  # (`blend: false`) so the quadriceps keep their moment arm in deep flexion (Buford et al. 1997)
+  patella:                 {body: right_knee, pos: [0.045, 0.025, 0.000]}
   medial_condyle_posterior:  {body: right_hip, pos: [-0.025, -0.390, -0.025]}
   lateral_condyle_posterior: {body: right_hip, pos: [-0.025, -0.390, 0.025]}
   medial_knee:             {body: right_hip, pos: [-0.020, -0.410, -0.040]}
@@ -202,13 +206,13 @@ muscles:
   - {name: gluteus_maximus_inferior, groups: [gluteus_maximus, hip_extensors], f0_n: 370.52, source: "Table 4.1",
      path: [coccyx, {at: ischial_tuberosity, offset: [-0.025, 0.000, 0.030]}, {at: gluteal_tuberosity, offset: [0.0, -0.030, 0.0]}]}
   - {name: gluteus_medius_anterior, groups: [gluteus_medius, hip_abductors], f0_n: 549.90, source: "Table 4.1",
-     path: [{at: iliac_crest_anterior, offset: [0.025, -0.010, -0.005]}, {at: greater_trochanter, offset: [-0.005, 0.0, 0.0]}]}
+     path: [{at: iliac_crest_anterior, offset: [0.030, -0.015, -0.005]}, {at: greater_trochanter, offset: [-0.020, 0.010, -0.005]}]}
   - {name: gluteus_medius_middle, groups: [gluteus_medius, hip_abductors], f0_n: 549.90, source: "Table 4.1",
      path: [iliac_crest_middle, greater_trochanter]}
   - {name: gluteus_medius_posterior, groups: [gluteus_medius, hip_abductors], f0_n: 549.90, source: "Table 4.1",
      path: [iliac_crest_posterior, gt_posterior]}
   - {name: gluteus_minimus_anterior, groups: [gluteus_minimus, hip_abductors], f0_n: 190.0, source: "Delp et al. 1990 (gmin1-2)",
-     path: [{at: asis, offset: [0.000, -0.015, -0.010]}, {at: greater_trochanter, offset: [0.005, 0.000, 0.000]}]}
+     path: [{at: asis, offset: [0.000, -0.020, -0.010]}, {at: greater_trochanter, offset: [-0.020, 0.005, -0.005]}]}
   - {name: gluteus_minimus_posterior, groups: [gluteus_minimus, hip_abductors], f0_n: 215.0, source: "Delp et al. 1990 (gmin3)",
      path: [{at: iliac_crest_middle, offset: [-0.020, -0.040, -0.015]}, {at: greater_trochanter, offset: [-0.010, 0.005, 0.0]}]}
   - {name: psoas_major_superior, groups: [iliopsoas, psoas_major, hip_flexors], f0_n: 239.85, source: "Table 4.1",
@@ -224,7 +228,7 @@ muscles:
   - {name: sartorius, groups: [hip_flexors, knee_flexors], f0_n: 104.0, source: "Delp et al. 1990",
      path: [asis, {at: femur_anterior_mid, offset: [0.0, 0.0, -0.030]}, {at: linea_aspera_distal, offset: [0.0, -0.040, -0.030]}, medial_knee, pes_anserinus]}
   - {name: rectus_femoris, groups: [quadriceps, hip_flexors, knee_extensors], f0_n: 424.40, source: "Table 4.1",
-     path: [aiis, {at: femur_anterior_proximal, offset: [0.020, 0.030, 0.0]}, femur_anterior_distal, patella, tibial_tuberosity]}
+     path: [aiis, {at: femur_anterior_proximal, offset: [0.020, 0.030, 0.0]}, femur_anterior_distal, {at: patella, blend: false}, tibial_tuberosity]}
   - {name: adductor_longus, groups: [hip_adductors], f0_n: 418.0, source: "Delp et al. 1990",
      path: [pubic_tubercle, linea_aspera_mid]}
   - {name: adductor_brevis, groups: [hip_adductors], f0_n: 286.0, source: "Delp et al. 1990",
@@ -256,17 +260,17 @@ muscles:
      path: [linea_aspera_mid, popliteal_lateral, fibular_head]}
   # ======================= vasti (thigh -> shank)
   - {name: vastus_medialis_proximal, groups: [quadriceps, vasti, vastus_medialis, knee_extensors], f0_n: 721.85, source: "Table 4.1",
-     path: [femur_medial_proximal, {at: femur_anterior_distal, offset: [0.0, 0.0, -0.025]}, patella, tibial_tuberosity]}
+     path: [femur_medial_proximal, {at: femur_anterior_distal, offset: [0.0, 0.0, -0.025]}, {at: patella, blend: false}, tibial_tuberosity]}
   - {name: vastus_medialis_distal, groups: [quadriceps, vasti, vastus_medialis, knee_extensors], f0_n: 721.85, source: "Table 4.1",
-     path: [{at: linea_aspera_mid, offset: [0.020, 0.0, -0.010]}, {at: femur_anterior_distal, offset: [-0.005, 0.010, -0.030]}, patella, tibial_tuberosity]}
+     path: [{at: linea_aspera_mid, offset: [0.020, 0.0, -0.010]}, {at: femur_anterior_distal, offset: [-0.005, 0.010, -0.030]}, {at: patella, blend: false}, tibial_tuberosity]}
   - {name: vastus_lateralis_proximal, groups: [quadriceps, vasti, vastus_lateralis, knee_extensors], f0_n: 1127.70, source: "Table 4.1",
-     path: [femur_lateral_proximal, {at: femur_anterior_distal, offset: [0.0, 0.0, 0.025]}, patella, tibial_tuberosity]}
+     path: [femur_lateral_proximal, {at: femur_anterior_distal, offset: [0.0, 0.0, 0.025]}, {at: patella, blend: false}, tibial_tuberosity]}
   - {name: vastus_lateralis_distal, groups: [quadriceps, vasti, vastus_lateralis, knee_extensors], f0_n: 1127.70, source: "Table 4.1",
-     path: [{at: linea_aspera_mid, offset: [0.020, 0.0, 0.030]}, {at: femur_anterior_distal, offset: [-0.005, 0.010, 0.030]}, patella, tibial_tuberosity]}
+     path: [{at: linea_aspera_mid, offset: [0.020, 0.0, 0.030]}, {at: femur_anterior_distal, offset: [-0.005, 0.010, 0.030]}, {at: patella, blend: false}, tibial_tuberosity]}
   - {name: vastus_intermedius_proximal, groups: [quadriceps, vasti, vastus_intermedius, knee_extensors], f0_n: 512.10, source: "Table 4.1",
-     path: [femur_anterior_proximal, femur_anterior_distal, patella, tibial_tuberosity]}
+     path: [femur_anterior_proximal, femur_anterior_distal, {at: patella, blend: false}, tibial_tuberosity]}
   - {name: vastus_intermedius_distal, groups: [quadriceps, vasti, vastus_intermedius, knee_extensors], f0_n: 512.10, source: "Table 4.1",
-     path: [femur_anterior_mid, {at: femur_anterior_distal, offset: [0.0, 0.0, 0.005]}, patella, tibial_tuberosity]}
+     path: [femur_anterior_mid, {at: femur_anterior_distal, offset: [0.0, 0.0, 0.005]}, {at: patella, blend: false}, tibial_tuberosity]}
   # ======================= calf (thigh/shank -> foot)
   - {name: gastrocnemius_medialis, groups: [gastrocnemius, plantar_flexors, triceps_surae, knee_flexors], f0_n: 1308.00, source: "Table 4.1",
      path: [medial_condyle_posterior, calf_medial, achilles, calcaneus]}

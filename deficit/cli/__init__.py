@@ -33,6 +33,12 @@ def _mount() -> None:
     except ImportError:
         pass
     try:
+        from . import render as render_cli
+
+        app.command("render")(render_cli.render)
+    except ImportError:
+        pass
+    try:
         from . import report as report_cli
 
         app.command("report")(report_cli.report)

@@ -69,7 +69,9 @@ def run(
     if render:
         from ..report.render import render_episode_gif  # noqa: F401 (issue 6)
 
-        render_episode_gif(cfg, render)
+        out = render_episode_gif(cfg, render)
+        if not json_out:
+            console.print(f"wrote {out}")
     d = {
         "motion": motion, "seed": seed, "survived_frames": res.survived_frames, "clip_frames": res.clip_frames,
         "success": res.success, "survived": res.survived, "achieved": res.achieved, "fall_reason": res.fall_reason,

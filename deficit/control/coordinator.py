@@ -31,7 +31,7 @@ class StaticOptimization:
     kind = "static_optimization"
 
     def __init__(self, ndof: int, n_muscles: int, effort_weight: float = 1e-3, tol: float = 1e-7,
-                 max_iter: int = 100, dof_weights: np.ndarray | None = None):
+                 max_iter: int = 50, dof_weights: np.ndarray | None = None):
         self.ndof, self.M = ndof, n_muscles
         self.eps = float(effort_weight)
         self.tol = tol

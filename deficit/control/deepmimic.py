@@ -243,7 +243,6 @@ class DeepMimicWalkLayer:
         self._dof_in_43 = np.array(dof_in_43)
         self._sph_slots = np.array(sph_slots)
         self._rev_slots = np.array(rev_slots)
-        self._sph_idx43 = (self._sph_slots[:, None] + np.arange(3)[None, :])  # (8, 3)
         self._zero43 = [0.0] * k
         self._EJ = np.eye(k)[:, self._dof_in_43]
         self._link_ids = list(range(NUM_LINKS))

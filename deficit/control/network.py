@@ -61,7 +61,7 @@ class NetworkCoordinator:
 
     def config(self) -> dict:
         return {"kind": self.kind, "hidden": list(self.hidden), "effort_weight": self.effort_weight,
-                "pairs": self.pairs.tolist(), "torque_scale_nm": TORQUE_SCALE_NM}
+                "pairs": self.pairs.astype(np.int32), "torque_scale_nm": TORQUE_SCALE_NM}
 
     def torch_module(self):
         import torch
@@ -74,7 +74,7 @@ class NetworkCoordinator:
         return torch.nn.Sequential(*layers)
 
     def state_dict(self) -> dict:
-        return {f"{i}": {"W": W.tolist(), "b": b.tolist()} for i, (W, b) in enumerate(self.weights)}
+        return {f"{i}": {"W": W.astype(np.float32), "b": b.astype(np.float32)} for i, (W, b) in enumerate(self.weights)}
 
     def load_state_dict(self, sd: dict) -> None:
         self.weights = [(np.asarray(sd[k]["W"], dtype=np.float64), np.asarray(sd[k]["b"], dtype=np.float64))

@@ -117,7 +117,7 @@ def train_network(character: Character, data: Dataset, epochs: int = 30, batch: 
             opt.zero_grad()
             loss.backward()
             opt.step()
-            tot += float(loss) * len(b)
+            tot += float(loss.detach()) * len(b)
         history.append(tot / N)
         if progress is not None:
             progress(ep, tot / N)

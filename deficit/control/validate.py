@@ -72,7 +72,8 @@ def run_torque_only(
     peak_desired_per_dof (before clipping),
     peak_torque_per_joint, mean_abs_torque_per_joint, clip_fraction (share of DoF-steps clipped),
     steps, wall_s, realtime_factor (simulated s per wall s, whole episode incl. set-up), cpu_s,
-    realtime_factor_cpu (per process CPU s: less sensitive to other load), controller_s_per_step.
+    realtime_factor_cpu (per process CPU s: less sensitive to other load), controller_s_per_step,
+    us_per_step (wall µs per step: read, controller, bookkeeping, step = apply + stepSimulation, fall_check).
 
     `link_friction`, if given, is set on every humanoid link before the layer's reset (the DeepMimic
     layer itself sets DeepMimic's 0.9 at reset).
@@ -110,12 +111,17 @@ def run_torque_only(
         contacts = functools.partial(pybullet.getContactPoints, physicsClientId=cid)
         base_pose = functools.partial(pybullet.getBasePositionAndOrientation, physicsClientId=cid)
         ctrl_s = 0.0
+        tm = {"read": 0.0, "controller": 0.0, "bookkeeping": 0.0, "step": 0.0, "fall_check": 0.0}
+        clock = time.perf_counter
         for k in range(n_steps):
             t = k * timestep_s
+            c0 = clock()
             state = io.read()
-            c0 = time.perf_counter()
+            c1 = clock()
             tau = np.asarray(layer.desired_torques(p, body, io, state, t), dtype=float)
-            ctrl_s += time.perf_counter() - c0
+            c2 = clock()
+            ctrl_s += c2 - c1
+            tm["read"] += c1 - c0
             if not np.all(np.isfinite(tau)):
                 fell, reason = True, "non-finite torque"
                 break
@@ -126,8 +132,10 @@ def run_torque_only(
             np.maximum(peak, np.abs(tau), out=peak)
             hist[k] = tau
             sum_abs += np.abs(tau)
+            c3 = clock()
             io.apply_torques(tau)
             step()
+            c4 = clock()
             steps = k + 1
             for c in contacts(bodyA=body, bodyB=plane):
                 if c[3] not in allowed:
@@ -135,8 +143,12 @@ def run_torque_only(
                     break
             if not fell and base_pose(body)[0][1] < min_root_height_m:
                 fell, reason = True, f"root below {min_root_height_m} m"
+            tm["bookkeeping"] += c3 - c2
+            tm["step"] += c4 - c3
+            tm["fall_check"] += clock() - c4
             if fell:
                 break
+        tm["controller"] = ctrl_s
         wall = time.perf_counter() - t_wall0
         cpu = time.process_time() - t_cpu0
         r1 = np.asarray(p.getBasePositionAndOrientation(body)[0])
@@ -167,6 +179,7 @@ def run_torque_only(
             "cpu_s": cpu,
             "realtime_factor_cpu": survived / cpu if cpu > 0 else float("inf"),
             "controller_s_per_step": ctrl_s / max(steps, 1),
+            "us_per_step": {k: 1e6 * v / max(steps, 1) for k, v in tm.items()},
         }
     finally:
         p.disconnect()

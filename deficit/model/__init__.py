@@ -14,10 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .humanoid import HumanoidSpec, humanoid_spec
+from .humanoid import HumanoidSpec, humanoid_spec, load_humanoid
 from .muscleset import MuscleSetFile, load_muscle_file
 
 BUILTIN_CHARACTERS = ("humanoid",)
+DEFAULT_BASE_POS = (0.0, 0.889540, 0.0)  # the humanoid's (DeepMimic's) initial base position
 
 
 def asset_path(name: str) -> Path:
@@ -30,6 +31,17 @@ class Character:
     name: str
     spec: HumanoidSpec
     muscles: MuscleSetFile
+    source: object = None  # the importer's model (deficit.model.mass.MassModel for mass:PATH), or None
+    base_pos: tuple = DEFAULT_BASE_POS  # base position at the rest pose, feet on the ground
+    primary_axes: dict | None = None  # group -> (dof, sign, action) for `model check`; None: the humanoid's
+
+    def load(self, p, base_pos=None, base_quat=(0, 0, 0, 1)) -> int:
+        """Load this character into a connected PyBullet client, every motor disabled; returns its body id."""
+        if self.source is None:
+            return load_humanoid(p, base_pos if base_pos is not None else self.base_pos, base_quat)
+        from .mass import load_urdf_character
+
+        return load_urdf_character(p, self.source, base_pos, base_quat)
 
     @property
     def muscle_names(self) -> list[str]:
@@ -99,10 +111,11 @@ def _load(name: str, muscle_file: str | None) -> Character:
         path = muscle_file or str(asset_path("humanoid_muscles.yaml"))
         return Character(name=name, spec=spec, muscles=load_muscle_file(path, spec))
     if name.startswith("mass:"):
-        raise NotImplementedError(
-            f"model {name!r}: the Lee 2019 (MASS) importer is not implemented yet (issue 7); "
-            f"valid models: {', '.join(BUILTIN_CHARACTERS)}"
-        )
+        from .mass import mass_character
+
+        if muscle_file is not None:
+            raise ValueError(f"model {name!r}: give the muscle XML in the model spec (mass:human.xml,muscles.xml)")
+        return mass_character(name[len("mass:"):])
     close = difflib.get_close_matches(name, BUILTIN_CHARACTERS, n=3)
     raise KeyError(f"unknown model {name!r}; valid: {', '.join(BUILTIN_CHARACTERS)} or mass:PATH"
                    + (f" (did you mean {close[0]}?)" if close else ""))

@@ -47,6 +47,10 @@ class MuscleDef:
     l_mtnorm: float
     anchors: list[tuple[str, np.ndarray]]  # (body name, body-local position m)
     source: str = ""
+    # optional explicit LBS weights, one list per anchor of (body name, body-local position m, weight);
+    # when given, MuscleLayer uses them as they are instead of its own blending rule (MASS imports)
+    blend: list[list[tuple[str, np.ndarray, float]]] | None = None
+    no_blend: frozenset = frozenset()  # anchor indices marked `blend: false` (kept on their body)
 
 
 def _mirror_body(body: str, side: str) -> str:
@@ -114,9 +118,12 @@ def load_muscle_file(path: str | Path, spec: HumanoidSpec) -> MuscleSetFile:
         if not f0 > 0:
             raise MuscleSetError(f"{where}.f0_n: expected a positive force in N, got {m['f0_n']!r}")
         right_anchors = []
+        no_blend = set()
         for k, a in enumerate(m["path"]):
             if isinstance(a, str):
                 a = {"at": a}
+            if a.get("blend", True) is False:
+                no_blend.add(k)
             if "at" in a:
                 if a["at"] not in landmarks:
                     close = difflib.get_close_matches(a["at"], list(landmarks), n=3)
@@ -142,7 +149,7 @@ def load_muscle_file(path: str | Path, spec: HumanoidSpec) -> MuscleSetFile:
                     f0_n=f0 * out.mass_scale, f0_literature_n=f0,
                     l_tnorm=float(m.get("l_tnorm", data.get("defaults", {}).get("l_tnorm", 0.2))),
                     l_mtnorm=float(m.get("l_mtnorm", data.get("defaults", {}).get("l_mtnorm", 1.0))),
-                    anchors=anchors, source=str(m.get("source", "")),
+                    anchors=anchors, source=str(m.get("source", "")), no_blend=frozenset(no_blend),
                 )
             )
         for g in m["groups"]:

@@ -1,0 +1,158 @@
+"""`deficit sweep`: a thin typer wrapper around deficit.sweep.run_sweep.
+
+Mounted by the app as `app.command("sweep")(sweep)`. The hidden options --episode-fn and
+--character (MODULE:NAME) swap in another episode function / character factory: tests use them
+to drive a real subprocess sweep with a fast fake.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+
+def _fmt_level(x) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{float(x) * 100:.0f}%"
+
+
+def _summary_table(summary):
+    from rich.table import Table
+
+    tol = summary.tolerance
+    levels = [c[len("frames_"):] for c in tol.columns if c.startswith("frames_")]
+    table = Table(title=f"{summary.out_dir}  ({summary.total} episodes: {summary.skipped} reused, "
+                        f"{summary.ran} run, {summary.failed} errors)")
+    for col in ("motion", "target", "side", "tolerated", "first failing"):
+        table.add_column(col)
+    for lab in levels:
+        table.add_column(_fmt_level(float(lab)) + "\nsucc (frames)", justify="right")
+    for _, r in tol.iterrows():
+        cells = [Path(str(r["motion"])).name, str(r["target"]), str(r["side"]),
+                 _fmt_level(r["tolerated_level"]), _fmt_level(r["first_failing_level"])]
+        for lab in levels:
+            s, f = r[f"success_{lab}"], r[f"frames_{lab}"]
+            if isinstance(s, float) and math.isnan(s):
+                cells.append("")
+            else:
+                fr = "-" if math.isnan(f) else f"{f:.0f}"
+                cells.append(f"{int(s)}/{int(r['seeds'])} ({fr})")
+        table.add_row(*cells)
+    return table
+
+
+def _load_ref(ref: str):
+    from ..sweep import _resolve_ref
+
+    return _resolve_ref(ref)
+
+
+def sweep(
+    motion: Annotated[Optional[list[str]], typer.Option("--motion", "-m", help="Built-in motion (walk, balance, jumping_jack) or a clip file; repeatable.")] = None,
+    group: Annotated[Optional[list[str]], typer.Option("--group", "-g", help="Muscle group to weaken; repeatable, each swept on its own.")] = None,
+    muscle: Annotated[Optional[list[str]], typer.Option("--muscle", help="Single muscle to weaken; repeatable.")] = None,
+    together: Annotated[Optional[bool], typer.Option("--together/--separately", help="Weaken all named groups/muscles at once (label 'a+b').")] = None,
+    side: Annotated[Optional[list[str]], typer.Option("--side", help="left, right or both (default both); repeatable.")] = None,
+    levels: Annotated[Optional[str], typer.Option("--levels", help="Strength levels in [0, 1], e.g. '1,0.8,0.6,0.4,0.2' (the default).")] = None,
+    seeds: Annotated[Optional[int], typer.Option("--seeds", min=1, help="Seeds per level: 0..N-1 (default 1).")] = None,
+    workers: Annotated[int, typer.Option("--workers", "-j", min=1, help="Local worker processes.")] = 1,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Results directory (default results/<motion>-<fingerprint>). Rerun to resume.")] = None,
+    policy: Annotated[Optional[str], typer.Option("--policy", help="Policy checkpoint (default: the motion's packaged policy).")] = None,
+    model: Annotated[Optional[str], typer.Option("--model", help="Character name (default humanoid).")] = None,
+    config: Annotated[Optional[Path], typer.Option("--config", "-c", help="Experiment YAML; flags override it.")] = None,
+    scheduler: Annotated[Optional[str], typer.Option("--scheduler", help="Dask scheduler address tcp://HOST:PORT instead of local workers.")] = None,
+    duration: Annotated[Optional[float], typer.Option("--duration", help="Simulated seconds per episode (default: clip + hold).")] = None,
+    episode_timeout: Annotated[Optional[float], typer.Option("--episode-timeout", help="Wall s after which a local episode is recorded as error:Timeout.")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout (progress goes to stderr).")] = False,
+    episode_fn: Annotated[Optional[str], typer.Option("--episode-fn", hidden=True)] = None,
+    character_ref: Annotated[Optional[str], typer.Option("--character", hidden=True)] = None,
+) -> None:
+    """Sweep muscle strength levels over motions and record survival, tolerance and activations.
+
+    Each --group/--muscle is swept on its own over the levels (or all at once with --together),
+    on each --side, for --seeds seeds. Every finished episode is stored at once: kill the sweep
+    and rerun the same command to run only the missing episodes.
+
+    Example:
+
+        deficit sweep --motion walk --group gluteus_medius --group plantar_flexors --seeds 3 --workers 2 --out results/walk_gm
+
+        deficit sweep --config experiments/example.yaml --workers 2
+    """
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from ..experiment import ExperimentError, apply_overrides, load_experiment, parse_levels
+    from ..sweep import SweepError, expand, load_character, run_sweep
+
+    err_console = Console(stderr=True)
+    out_console = err_console if json_out else Console()
+
+    def fail(msg: str, code: int = 2):
+        err_console.print(f"[bold red]error:[/] {msg}", highlight=False, markup=True, soft_wrap=True)
+        raise typer.Exit(code)
+
+    try:
+        lv = None
+        if levels is not None:
+            try:
+                lv = parse_levels(levels)
+            except ValueError as e:
+                fail(f"--levels: {e}")
+        exp = load_experiment(config) if config is not None else None
+        exp = apply_overrides(exp, motions=motion, groups=group, muscles=muscle, together=together, side=side,
+                              levels=lv, seeds=seeds, policy=policy, model=model, duration_s=duration)
+        character = _load_ref(character_ref)() if character_ref else load_character(exp.model)
+        plan = expand(exp, character)
+        if out is None:
+            stem = exp.name or "-".join(Path(m.motion).stem for m in exp.motions)
+            out = Path("results") / f"{stem}-{plan.fingerprint[:8]}"
+    except (ExperimentError, SweepError, KeyError, FileNotFoundError, NotImplementedError, ValueError) as e:
+        fail(str(e) if not isinstance(e, KeyError) or isinstance(e, SweepError) else str(e.args[0]))
+
+    progress = Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("episodes"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+        console=err_console,
+    )
+    task = progress.add_task("sweep", total=len(plan.configs))
+    state = {"first": None}
+
+    def on_progress(done: int, total: int, row) -> None:
+        if row is None:  # start: already-finished episodes do not count toward the ETA
+            state["first"] = done
+            progress.reset(task, total=total - done, completed=0)
+            progress.update(task, description=f"sweep ({done} reused)" if done else "sweep")
+            return
+        progress.update(task, completed=done - state["first"])
+
+    try:
+        with progress:
+            summary = run_sweep(plan, out, workers=workers, scheduler=scheduler, episode_fn=episode_fn,
+                                character=character, progress=on_progress, episode_timeout_s=episode_timeout)
+    except KeyboardInterrupt:
+        err_console.print(f"interrupted: finished episodes are stored in {out}; rerun the same command to resume",
+                          highlight=False, soft_wrap=True)
+        raise typer.Exit(130)
+    except (SweepError, FileNotFoundError) as e:
+        fail(str(e))
+
+    if json_out:
+        sys.stdout.write(json.dumps(summary.to_json(), indent=2, allow_nan=True) + "\n")
+    out_console.print(_summary_table(summary))
+    for w in summary.warnings:
+        err_console.print(f"[yellow]warning:[/] {w}", highlight=False, soft_wrap=True)
+    for eid, msg in summary.errors[:5]:
+        err_console.print(f"[yellow]episode {eid}[/]: {msg}", highlight=False, soft_wrap=True)
+    if len(summary.errors) > 5:
+        err_console.print(f"... and {len(summary.errors) - 5} more (see {out}/errors.json)")
+    if not json_out:
+        out_console.print(f"wrote {out}/episodes.parquet, episodes.csv, tolerance.csv, traces/, manifest.json")

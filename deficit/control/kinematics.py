@@ -1,0 +1,445 @@
+"""Our own forward kinematics, centre of mass, Jacobians and mass matrix of the humanoid.
+
+PyBullet's calculateJacobian raises for spherical joints, so controllers use this module.
+
+Generalized velocity ordering (nv = 6 + 28 = 34):
+    v = [base linear velocity (world, 3), base angular velocity (world, 3), joint velocities in
+         `HumanoidSpec.dof_names` order (spherical: child-frame axes x, y, z; revolute: angle rate)]
+which is exactly what `StateIO.read()` returns (`base_lin_vel`, `base_ang_vel`, `joint_qd`).
+
+Bodies are indexed 0..15 in the order `BODY_NAMES` = ["base", then the joints' child bodies in
+PyBullet index order]; `Kinematics.body_index[name]` gives the row.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from deficit.model.humanoid import HumanoidSpec, humanoid_spec
+
+GRAVITY = 9.81
+
+
+# ------------------------------------------------------------------------------------------------
+# quaternion helpers (x, y, z, w), vectorized over leading axes
+
+
+def quat_to_mat(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=float)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    out = np.empty(q.shape[:-1] + (3, 3))
+    out[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    out[..., 0, 1] = 2 * (x * y - z * w)
+    out[..., 0, 2] = 2 * (x * z + y * w)
+    out[..., 1, 0] = 2 * (x * y + z * w)
+    out[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    out[..., 1, 2] = 2 * (y * z - x * w)
+    out[..., 2, 0] = 2 * (x * z - y * w)
+    out[..., 2, 1] = 2 * (y * z + x * w)
+    out[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return out
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        axis=-1,
+    )
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=float)
+    return np.concatenate([-q[..., :3], q[..., 3:]], axis=-1)
+
+
+def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis * angle, angle in [0, pi]) of unit quaternions."""
+    q = np.asarray(q, dtype=float)
+    q = np.where(q[..., 3:4] < 0, -q, q)
+    v = q[..., :3]
+    s = np.linalg.norm(v, axis=-1)
+    ang = 2.0 * np.arctan2(s, q[..., 3])
+    scale = np.where(s > 1e-9, ang / np.maximum(s, 1e-12), 2.0)
+    return v * scale[..., None]
+
+
+def rotvec_to_quat(r: np.ndarray) -> np.ndarray:
+    r = np.asarray(r, dtype=float)
+    ang = np.linalg.norm(r, axis=-1)
+    half = 0.5 * ang
+    k = np.where(ang > 1e-12, np.sin(half) / np.maximum(ang, 1e-12), 0.5)
+    return np.concatenate([r * k[..., None], np.cos(half)[..., None]], axis=-1)
+
+
+def quat_from_euler_xyz(rx: float, ry: float, rz: float) -> np.ndarray:
+    """Intrinsic rotation R = Rx(rx) Ry(ry) Rz(rz) as a quaternion."""
+    qx = np.array([np.sin(rx / 2), 0, 0, np.cos(rx / 2)])
+    qy = np.array([0, np.sin(ry / 2), 0, np.cos(ry / 2)])
+    qz = np.array([0, 0, np.sin(rz / 2), np.cos(rz / 2)])
+    return quat_mul(quat_mul(qx, qy), qz)
+
+
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (..., 3) arrays (much cheaper than np.cross on small arrays)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+# ------------------------------------------------------------------------------------------------
+# compiled kernels (numba): the per-step forward kinematics and mass matrix of the controller
+
+
+@njit(cache=True)
+def _fk_kernel(base_pos, local_q, parent, origin, com_local, R, pos, com):
+    nb = local_q.shape[0]
+    Rl = np.empty((3, 3))
+    for b in range(nb):
+        x, y, z, w = local_q[b, 0], local_q[b, 1], local_q[b, 2], local_q[b, 3]
+        Rl[0, 0] = 1 - 2 * (y * y + z * z)
+        Rl[0, 1] = 2 * (x * y - z * w)
+        Rl[0, 2] = 2 * (x * z + y * w)
+        Rl[1, 0] = 2 * (x * y + z * w)
+        Rl[1, 1] = 1 - 2 * (x * x + z * z)
+        Rl[1, 2] = 2 * (y * z - x * w)
+        Rl[2, 0] = 2 * (x * z - y * w)
+        Rl[2, 1] = 2 * (y * z + x * w)
+        Rl[2, 2] = 1 - 2 * (x * x + y * y)
+        pa = parent[b]
+        if pa < 0:
+            for i in range(3):
+                pos[b, i] = base_pos[i]
+                for j in range(3):
+                    R[b, i, j] = Rl[i, j]
+        else:
+            for i in range(3):
+                acc = pos[pa, i]
+                for k in range(3):
+                    acc += R[pa, i, k] * origin[b, k]
+                pos[b, i] = acc
+                for j in range(3):
+                    acc = 0.0
+                    for k in range(3):
+                        acc += R[pa, i, k] * Rl[k, j]
+                    R[b, i, j] = acc
+        for i in range(3):
+            acc = pos[b, i]
+            for k in range(3):
+                acc += R[b, i, k] * com_local[b, k]
+            com[b, i] = acc
+
+
+@njit(cache=True)
+def _mass_matrix_kernel(ax, org, com, R, anc, mass, inertia_diag):
+    nb = com.shape[0]
+    nv = ax.shape[0]
+    M = np.zeros((nv, nv))
+    Jv = np.zeros((3, nv))
+    Jw = np.zeros((3, nv))
+    Iw = np.zeros((3, 3))
+    IJ = np.zeros((3, nv))
+    for b in range(nb):
+        for d in range(nv):
+            if anc[b, d]:
+                if d < 3:
+                    for i in range(3):
+                        Jv[i, d] = 1.0 if i == d else 0.0
+                        Jw[i, d] = 0.0
+                else:
+                    rx = com[b, 0] - org[d, 0]
+                    ry = com[b, 1] - org[d, 1]
+                    rz = com[b, 2] - org[d, 2]
+                    a0, a1, a2 = ax[d, 0], ax[d, 1], ax[d, 2]
+                    Jv[0, d] = a1 * rz - a2 * ry
+                    Jv[1, d] = a2 * rx - a0 * rz
+                    Jv[2, d] = a0 * ry - a1 * rx
+                    Jw[0, d] = a0
+                    Jw[1, d] = a1
+                    Jw[2, d] = a2
+            else:
+                for i in range(3):
+                    Jv[i, d] = 0.0
+                    Jw[i, d] = 0.0
+        for i in range(3):
+            for j in range(3):
+                acc = 0.0
+                for k in range(3):
+                    acc += R[b, i, k] * inertia_diag[b, k] * R[b, j, k]
+                Iw[i, j] = acc
+        for i in range(3):
+            for d in range(nv):
+                IJ[i, d] = Iw[i, 0] * Jw[0, d] + Iw[i, 1] * Jw[1, d] + Iw[i, 2] * Jw[2, d]
+        m = mass[b]
+        for d in range(nv):
+            if not anc[b, d]:
+                continue
+            for e in range(d, nv):
+                if not anc[b, e]:
+                    continue
+                val = m * (Jv[0, d] * Jv[0, e] + Jv[1, d] * Jv[1, e] + Jv[2, d] * Jv[2, e])
+                val += Jw[0, d] * IJ[0, e] + Jw[1, d] * IJ[1, e] + Jw[2, d] * IJ[2, e]
+                M[d, e] += val
+    for d in range(nv):
+        for e in range(d + 1, nv):
+            M[e, d] = M[d, e]
+    return M
+
+
+class Kinematics:
+    """Tree kinematics of the humanoid from its spec (no PyBullet calls).
+
+    `fk(base_pos, base_quat, joint_q)` returns a `Frames` object with world rotations, link-frame
+    origins and COM positions of all 16 bodies. Jacobians and the mass matrix follow from it.
+    """
+
+    def __init__(self, spec: HumanoidSpec | None = None, inertia_diag: dict | None = None):
+        self.spec = spec or humanoid_spec()
+        sp = self.spec
+        self.joints = sp.joints
+        self.body_names = ["base"] + [j.child for j in sp.joints]
+        self.body_index = {n: i for i, n in enumerate(self.body_names)}
+        nb = len(self.body_names)
+        self.nb = nb
+        self.parent = np.full(nb, -1, dtype=int)
+        self.origin = np.zeros((nb, 3))
+        for j in sp.joints:
+            c = self.body_index[j.child]
+            self.parent[c] = self.body_index[j.parent]
+            self.origin[c] = j.origin_m
+        self.mass = np.array([sp.bodies[n].mass_kg for n in self.body_names])
+        self.total_mass = float(self.mass.sum())
+        self.com_local = np.array([sp.bodies[n].com_m for n in self.body_names])
+        if inertia_diag is None:
+            inertia_diag = default_inertia_diag(sp)
+        self.inertia_local = np.array([np.diag(inertia_diag[n]) for n in self.body_names])
+        self._inertia_diag = np.ascontiguousarray(np.einsum("bii->bi", self.inertia_local))
+        # actuated joints in dof order
+        self.act = sp.actuated_joints
+        self.act_names = [j.name for j in self.act]
+        self.act_body = [self.body_index[j.child] for j in self.act]
+        self.dof_slices = {}
+        # dof table: for each generalized velocity index, its body (joint child) and local axis
+        nv = 6 + len(sp.dof_names)
+        self.nv = nv
+        self.dof_body = np.zeros(nv, dtype=int)  # body whose frame gives the axis / origin
+        self.dof_axis_local = np.zeros((nv, 3))
+        self.dof_is_lin = np.zeros(nv, dtype=bool)
+        for k in range(3):
+            self.dof_body[k] = 0
+            self.dof_is_lin[k] = True
+            self.dof_axis_local[k, k] = 1.0
+            self.dof_body[3 + k] = 0
+            self.dof_axis_local[3 + k, k] = 1.0
+        k = 6
+        for j in self.act:
+            b = self.body_index[j.child]
+            if j.kind == "spherical":
+                self.dof_slices[j.name] = slice(k, k + 3)
+                for a in range(3):
+                    self.dof_body[k] = b
+                    self.dof_axis_local[k, a] = 1.0
+                    k += 1
+            else:
+                self.dof_slices[j.name] = slice(k, k + 1)
+                self.dof_body[k] = b
+                self.dof_axis_local[k] = j.axis
+                k += 1
+        # base dofs use world axes (base angular velocity is in world frame)
+        self.dof_world_axis = np.zeros(nv, dtype=bool)
+        self.dof_world_axis[:6] = True
+        # ancestor mask: anc[b, d] True when dof d moves body b
+        anc = np.zeros((nb, nv), dtype=bool)
+        for b in range(nb):
+            chain = set()
+            x = b
+            while x >= 0:
+                chain.add(x)
+                x = self.parent[x]
+            for d in range(nv):
+                if d < 6 or (self.dof_body[d] in chain and self.dof_body[d] != 0):
+                    anc[b, d] = True
+        self.anc = anc
+        # subtree membership: sub[b, c] True when c is in the subtree rooted at b
+        sub = np.zeros((nb, nb), dtype=bool)
+        for c in range(nb):
+            x = c
+            while x >= 0:
+                sub[x, c] = True
+                x = self.parent[x]
+        self.subtree = sub
+        self.sub_mass = sub.astype(float) @ self.mass
+        self._jc_w = self.sub_mass[self.dof_body] / self.total_mass
+        self._sub_w = sub.astype(float) * self.mass[None, :] / np.maximum(self.sub_mass[:, None], 1e-12)
+        # bodies grouped by tree depth, so forward kinematics runs level by level (vectorized)
+        depth = np.zeros(nb, dtype=int)
+        for b in range(1, nb):
+            depth[b] = depth[self.parent[b]] + 1
+        self.levels = [np.where(depth == d)[0] for d in range(1, depth.max() + 1)]
+        self._sph_rows = np.array([b for j, b in zip(self.act, self.act_body) if j.kind == "spherical"], dtype=int)
+        self._rev_rows = np.array([b for j, b in zip(self.act, self.act_body) if j.kind != "spherical"], dtype=int)
+        self._rev_axes = np.array([j.axis for j in self.act if j.kind != "spherical"], dtype=float).reshape(-1, 3)
+        self._sph_pos = [k for k, j in enumerate(self.act) if j.kind == "spherical"]
+        self._rev_pos = [k for k, j in enumerate(self.act) if j.kind != "spherical"]
+
+    # ------------------------------------------------------------------------------------------
+    def fk(self, base_pos, base_quat, joint_q) -> "Frames":
+        """joint_q: list in actuated-joint order (quaternions / angles) or dict name -> q."""
+        if isinstance(joint_q, dict):
+            joint_q = [joint_q[n] for n in self.act_names]
+        nb = self.nb
+        local_q = np.zeros((nb, 4))
+        local_q[:, 3] = 1.0
+        local_q[0] = base_quat
+        local_q[self._sph_rows] = [joint_q[k] for k in self._sph_pos]
+        h = 0.5 * np.array([joint_q[k] for k in self._rev_pos], dtype=float)
+        local_q[self._rev_rows, :3] = self._rev_axes * np.sin(h)[:, None]
+        local_q[self._rev_rows, 3] = np.cos(h)
+        R = np.empty((nb, 3, 3))
+        pos = np.empty((nb, 3))
+        com = np.empty((nb, 3))
+        _fk_kernel(np.asarray(base_pos, dtype=float), local_q, self.parent, self.origin, self.com_local, R, pos, com)
+        return Frames(R, pos, com, self)
+
+    def fk_state(self, state) -> "Frames":
+        return self.fk(state.base_pos, state.base_quat, state.joint_q)
+
+
+class Frames:
+    """World frames of all bodies for one configuration, with lazily computed Jacobians."""
+
+    def __init__(self, R, pos, com, kin: Kinematics):
+        self.R, self.pos, self.com, self.kin = R, pos, com, kin
+        self._axes = None
+        self._Jv = None
+        self._Jw = None
+
+    @property
+    def com_total(self) -> np.ndarray:
+        if getattr(self, "_ct", None) is None:
+            self._ct = (self.kin.mass @ self.com) / self.kin.total_mass
+        return self._ct
+
+    def subtree_com(self) -> np.ndarray:
+        """(nb, 3) COM of each body's subtree."""
+        if getattr(self, "_csub", None) is None:
+            self._csub = self.kin._sub_w @ self.com
+        return self._csub
+
+    def dof_axes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(nv,3) world axis of every dof and (nv,3) world origin (joint position)."""
+        if self._axes is None:
+            k = self.kin
+            ax = np.einsum("dij,dj->di", self.R[k.dof_body], k.dof_axis_local)
+            ax[:6] = k.dof_axis_local[:6]
+            org = self.pos[k.dof_body]
+            self._axes = (ax, org)
+        return self._axes
+
+    def point_jacobian(self, body: int, point: np.ndarray) -> np.ndarray:
+        """(3, nv) linear Jacobian of a world point rigidly attached to `body`."""
+        k = self.kin
+        ax, org = self.dof_axes()
+        J = np.cross(ax, point[None, :] - org)
+        J[:3] = np.eye(3)
+        J[~k.anc[body]] = 0.0
+        return J.T
+
+    def body_jacobians(self):
+        """Jv (nb, 3, nv) of each body's COM and Jw (nb, 3, nv) angular Jacobians."""
+        if self._Jv is None:
+            k = self.kin
+            ax, org = self.dof_axes()
+            r = self.com[:, None, :] - org[None, :, :]  # (nb, nv, 3)
+            Jv = np.cross(ax[None, :, :], r)
+            Jv[:, :3, :] = np.eye(3)[None]
+            Jw = np.broadcast_to(ax[None], Jv.shape).copy()
+            Jw[:, :3, :] = 0.0
+            mask = ~k.anc
+            Jv[mask] = 0.0
+            Jw[mask] = 0.0
+            self._Jv = np.transpose(Jv, (0, 2, 1))
+            self._Jw = np.transpose(Jw, (0, 2, 1))
+        return self._Jv, self._Jw
+
+    def com_jacobian(self) -> np.ndarray:
+        """(3, nv) Jacobian of the whole-body COM (each dof moves its child subtree's mass)."""
+        if getattr(self, "_Jc", None) is None:
+            k = self.kin
+            ax, org = self.dof_axes()
+            b = k.dof_body
+            J = cross3(ax, self.subtree_com()[b] - org) * k._jc_w[:, None]
+            J[:3] = np.eye(3)
+            J[3:6] = cross3(ax[3:6], self.com_total - org[3:6])
+            self._Jc = J.T
+        return self._Jc
+
+    def body_angular_velocities(self, v: np.ndarray) -> np.ndarray:
+        """(nb, 3) world angular velocity of every body (cheaper than the Jacobians)."""
+        k = self.kin
+        ax, _ = self.dof_axes()
+        contrib = ax * v[:, None]
+        contrib[:3] = 0.0
+        return k.anc.astype(float) @ contrib
+
+    def mass_matrix(self) -> np.ndarray:
+        """(nv, nv) joint-space mass matrix for the v ordering of this module."""
+        k = self.kin
+        ax, org = self.dof_axes()
+        return _mass_matrix_kernel(ax, org, self.com, self.R, k.anc, k.mass, k._inertia_diag)
+
+    def mass_matrix_numpy(self) -> np.ndarray:
+        """Reference (numpy) version of `mass_matrix`."""
+        k = self.kin
+        Jv, Jw = self.body_jacobians()
+        A = (np.sqrt(k.mass)[:, None, None] * Jv).reshape(-1, k.nv)
+        Jl = np.matmul(np.transpose(self.R, (0, 2, 1)), Jw)  # angular Jacobians in body frames
+        B = (np.sqrt(np.einsum("bii->bi", k.inertia_local))[:, :, None] * Jl).reshape(-1, k.nv)
+        M = A.T @ A + B.T @ B
+        return M
+
+
+def default_inertia_diag(spec: HumanoidSpec) -> dict:
+    """Principal inertias PyBullet computes from each collision shape (measured to match)."""
+    out = {}
+    for name, b in spec.bodies.items():
+        m = b.mass_kg
+        if b.shape == "sphere":
+            r = b.shape_size_m[0]
+            i = 0.4 * m * r * r
+            out[name] = np.array([i, i, i])
+        elif b.shape == "box":
+            sx, sy, sz = b.shape_size_m
+            out[name] = m / 12.0 * np.array([sy * sy + sz * sz, sx * sx + sz * sz, sx * sx + sy * sy])
+        elif b.shape == "capsule":
+            length, r = b.shape_size_m
+            # PyBullet's btCapsuleShape inertia: approximated as a box of the capsule's extent
+            lx = 2 * r
+            ly = length + 2 * r
+            out[name] = m / 12.0 * np.array([ly * ly + lx * lx, lx * lx + lx * lx, ly * ly + lx * lx])
+        else:
+            i = max(m, 1e-9) * 1e-4
+            out[name] = np.array([i, i, i])
+    return out
+
+
+def inertia_from_pybullet(p, body: int, spec: HumanoidSpec) -> dict:
+    out = {"base": np.array(p.getDynamicsInfo(body, -1)[2])}
+    for j in spec.joints:
+        out[j.child] = np.array(p.getDynamicsInfo(body, j.index)[2])
+    return out
+
+
+def state_velocity(state) -> np.ndarray:
+    """(nv,) generalized velocity of a CharacterState in this module's ordering."""
+    parts = [np.asarray(state.base_lin_vel, float), np.asarray(state.base_ang_vel, float)]
+    parts += [np.atleast_1d(np.asarray(v, float)) for v in state.joint_qd]
+    return np.concatenate(parts)

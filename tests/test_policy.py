@@ -1,0 +1,37 @@
+"""Policy checkpoints (issue 4 §1)."""
+import numpy as np
+import pytest
+
+from deficit.control.policy import PolicyError, default_policy, load_policy, read_checkpoint, save_policy
+
+
+def test_checkpoint_round_trip_and_refusals(character, tmp_path):
+    pol = default_policy("walk", character)
+    path = save_policy(tmp_path / "walk.pt", pol, character, training={"note": "test"})
+    ck = read_checkpoint(path)
+    assert ck["format_version"] == 1
+    assert ck["character"]["muscle_sha256"] == character.muscles.sha256
+    assert ck["motion"]["id"] == "walk" and len(ck["motion"]["clip_sha256"]) == 64
+    assert ck["trajectory_layer"]["kind"] == "deepmimic_walk"
+    assert {"torch", "numpy", "deficit"} <= set(ck["versions"])
+    back = load_policy(str(path), "walk", character)
+    assert back.layer.name == pol.layer.name and back.coordinator.kind == pol.coordinator.kind
+    # another clip: refused, naming both
+    with pytest.raises(PolicyError, match="balance"):
+        load_policy(str(path), "balance", character)
+    # another muscle set: refused
+    import torch
+
+    ck["character"]["muscle_sha256"] = "0" * 64
+    torch.save(ck, tmp_path / "other.pt")
+    with pytest.raises(PolicyError, match="muscle set"):
+        load_policy(str(tmp_path / "other.pt"), "walk", character)
+
+
+def test_not_a_checkpoint(tmp_path):
+    bad = tmp_path / "x.pt"
+    bad.write_bytes(b"not a torch file")
+    with pytest.raises(PolicyError, match="not a deficit policy checkpoint"):
+        read_checkpoint(bad)
+    with pytest.raises(FileNotFoundError):
+        read_checkpoint(tmp_path / "missing.pt")

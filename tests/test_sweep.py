@@ -1,0 +1,558 @@
+"""Sweeps: expansion, storage, resume after Ctrl-C/SIGKILL, failures, workers, Dask.
+
+Most tests use `fake_episode` (a deterministic, seeded stand-in for deficit.sim.run_episode)
+and `FakeCharacter`, passed by dependency injection; worker processes import them from this
+module. `test_real_*` run deficit.sim.run_episode and skip while it does not exist.
+"""
+from __future__ import annotations
+
+import difflib
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from deficit.experiment import apply_overrides
+from deficit.results import (
+    EpisodeConfig,
+    EpisodeResult,
+    EpisodeTraces,
+    episode_columns,
+    read_traces,
+)
+from deficit.sweep import (
+    SweepError,
+    UnknownNameError,
+    consolidate,
+    expand,
+    run_sweep,
+    tolerance_table,
+)
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+CLIP_FRAMES = 60
+
+
+class FakeCharacter:
+    """The lead's Character API: muscle_names, groups (base names), resolve(name, side)."""
+
+    groups = {
+        "gluteus_medius": ["gluteus_medius_anterior", "gluteus_medius_posterior"],
+        "plantar_flexors": ["soleus", "gastrocnemius_medial"],
+        "hip_flexors": ["iliopsoas"],
+        "trunk": ["erector_spinae"],
+    }
+    suffix = {"right": "_r", "left": "_l"}
+
+    def __init__(self):
+        self.bases = [b for g in self.groups.values() for b in g]
+        self.muscle_names = [b + s for b in self.bases for s in ("_r", "_l")]
+
+    def resolve(self, name, side):
+        sides = ["right", "left"] if side == "both" else [side]
+        if name in self.groups:
+            bases = self.groups[name]
+        elif name in self.bases:
+            bases = [name]
+        elif name in self.muscle_names:
+            return [name]
+        elif name == "all":
+            bases = self.bases
+        else:
+            raise KeyError(f"unknown muscle or group {name!r}; closest: "
+                           f"{difflib.get_close_matches(name, list(self.groups) + self.bases)}")
+        return [b + self.suffix[s] for b in bases for s in sides]
+
+
+# level below which each base muscle makes the fake motion fail
+_NEED = {"gluteus_medius_anterior": 0.5, "gluteus_medius_posterior": 0.5, "soleus": 0.7, "gastrocnemius_medial": 0.7, "iliopsoas": 0.3, "erector_spinae": 0.1}
+
+
+def fake_episode(config: EpisodeConfig, *, traces: bool = True) -> EpisodeResult:
+    """Deterministic in (config, seed); options steer failures for the tests."""
+    opts = config.options
+    time.sleep(float(os.environ.get("FAKE_EPISODE_SLEEP_S", opts.get("sleep_s", 0.0))))
+    busy_until = time.perf_counter() + float(os.environ.get("FAKE_EPISODE_BUSY_S", 0.0))
+    while time.perf_counter() < busy_until:  # CPU-bound, like a real episode
+        pass
+    if config.target in opts.get("raise_for", []):
+        raise RuntimeError("boom")
+    if config.target in opts.get("diverge_for", []):
+        raise FloatingPointError("velocity exploded")
+    if config.target in opts.get("crash_for", []) and config.level < 1.0:
+        os._exit(3)
+    if config.target in opts.get("hang_for", []) and config.level < 1.0:
+        time.sleep(60)
+    rng = np.random.default_rng([config.seed, int(config.level * 1000)])
+    need = max([_NEED.get(m.rsplit("_", 1)[0], 0.0) for m in config.strength] + [0.0])
+    weakest = min(config.strength.values(), default=1.0)
+    # a seed-dependent margin, so that levels near the threshold differ across seeds
+    ok = weakest + 0.06 * rng.standard_normal() >= need
+    frames = CLIP_FRAMES if ok else int(CLIP_FRAMES * 0.9 * weakest / max(need, 1e-6))
+    ch = FakeCharacter()
+    n = 24
+    act = rng.random((n, len(ch.muscle_names))).astype(np.float32) * 0.5
+    for j, m in enumerate(ch.muscle_names):
+        if m in config.strength:
+            act[:, j] = np.minimum(1.0, act[:, j] / max(config.strength[m], 0.05))
+    effort = math.nan if config.target in opts.get("nan_for", []) else float((act**2).sum() / 30.0)
+    res = EpisodeResult.for_config(
+        config,
+        survived_frames=frames,
+        clip_frames=CLIP_FRAMES,
+        survived=bool(ok),
+        achieved=bool(ok),
+        success=bool(ok),
+        fall_reason="" if ok else "pelvis_low",
+        fall_time_s=math.nan if ok else frames / 30.0,
+        tracking_error_rad=float(0.1 + rng.random() * 0.01),
+        ee_deviation_m=0.05,
+        pelvis_deviation_m=0.02,
+        effort=effort,
+        torque_shortfall=float(1.0 - weakest) * 0.1,
+        sim_time_s=frames / 30.0,
+    )
+    if traces:
+        res.traces = EpisodeTraces(np.arange(n) / 30.0, (np.arange(n) / n) % 1.0, act, ch.muscle_names)
+    return res
+
+
+FAKE = "test_sweep:fake_episode"
+
+
+def make_exp(**kw):
+    kw.setdefault("motions", ["walk"])
+    kw.setdefault("groups", ["gluteus_medius", "plantar_flexors"])
+    kw.setdefault("levels", [1.0, 0.8, 0.6, 0.4])
+    kw.setdefault("seeds", 2)
+    options = kw.pop("options", None)
+    exp = apply_overrides(None, **kw)
+    if options:
+        exp = exp.model_copy(update={"options": options})
+    return exp
+
+
+def reference(exp) -> pd.DataFrame:
+    """The episodes table of `exp` computed in this process, one episode after another."""
+    from deficit.results import result_to_row, rows_to_frame
+    from deficit.sweep import execute_episode
+
+    plan = expand(exp, FakeCharacter())
+    rows = [result_to_row(execute_episode(fake_episode, c, True, plan.groups_full)[0], plan.groups)
+            for c in plan.configs]
+    return rows_to_frame(rows, plan.groups)
+
+
+def numbers(df: pd.DataFrame) -> pd.DataFrame:
+    """Everything but wall-clock time: what determinism and resume must reproduce."""
+    return df.drop(columns=["wall_time_s"]).reset_index(drop=True)
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def test_episode_id_is_stable_and_sensitive():
+    a = EpisodeConfig(motion="walk", strength={"x_r": 0.6, "y_r": 0.6}, target="g", level=0.6, seed=1)
+    b = EpisodeConfig(motion="walk", strength={"y_r": 0.6, "x_r": 0.6}, target="g", level=0.6, seed=1)
+    assert a.episode_id() == b.episode_id()
+    assert len(a.episode_id()) == 16
+    # pinned: a changed hash would make every stored sweep unresumable
+    assert a.episode_id() == "b199ccd3a5004427", a.episode_id()
+    assert EpisodeConfig.from_dict(a.to_dict()).episode_id() == a.episode_id()
+    for change in ({"seed": 2}, {"level": 0.4}, {"ee_tolerance_m": 0.2}, {"duration_s": 2.0}, {"side": "left"}):
+        assert EpisodeConfig(**{**a.to_dict(), **change}).episode_id() != a.episode_id(), change
+    with pytest.raises(ValueError, match="outside"):
+        EpisodeConfig(level=1.2)
+
+
+def test_expand_order_targets_sides_together():
+    ch = FakeCharacter()
+    plan = expand(make_exp(side=["left", "right"]), ch)
+    assert len(plan.configs) == 2 * 2 * 4 * 2  # targets x sides x levels x seeds
+    c0 = plan.configs[0]
+    assert (c0.target, c0.side, c0.level, c0.seed) == ("gluteus_medius", "left", 1.0, 0)
+    assert c0.muscles == ["gluteus_medius_anterior_l", "gluteus_medius_posterior_l"]
+    assert [c.level for c in plan.configs[:8]] == [1.0, 1.0, 0.8, 0.8, 0.6, 0.6, 0.4, 0.4]
+    tog = expand(make_exp(together=True, muscles=["iliopsoas"]), ch)
+    assert {c.target for c in tog.configs} == {"gluteus_medius+plantar_flexors+iliopsoas"}
+    assert len(tog.configs[0].muscles) == 10
+    assert expand(make_exp(), ch).fingerprint != plan.fingerprint
+    assert expand(make_exp(side=["left", "right"]), ch).fingerprint == plan.fingerprint
+
+
+def test_unknown_names_list_closest():
+    ch = FakeCharacter()
+    with pytest.raises(UnknownNameError, match="closest: gluteus_medius"):
+        expand(make_exp(groups=["gluteus_medus"]), ch)
+    with pytest.raises(UnknownNameError, match="groups are: gluteus_medius, hip_flexors"):
+        expand(make_exp(groups=["zzz"]), ch)
+    with pytest.raises(UnknownNameError, match="use --muscle"):
+        expand(make_exp(groups=["soleus"]), ch)
+    with pytest.raises(UnknownNameError, match="soleus"):
+        expand(make_exp(groups=[], muscles=["solues"]), ch)
+    with pytest.raises(SweepError, match="nothing to weaken"):
+        expand(make_exp(groups=[]), ch)
+
+
+def test_sweep_writes_schema_and_tolerance(tmp_path):
+    out = tmp_path / "r"
+    s = run_sweep(make_exp(), out, episode_fn=FAKE, character=FakeCharacter())
+    assert (s.total, s.ran, s.skipped, s.failed) == (16, 16, 0, 0)
+    groups = list(FakeCharacter.groups)
+    ep = pd.read_parquet(out / "episodes.parquet")
+    assert list(ep.columns) == episode_columns(groups)
+    assert len(ep) == 16 and ep["episode_id"].is_unique
+    csv = pd.read_csv(out / "episodes.csv")
+    assert list(csv.columns) == list(ep.columns) and len(csv) == 16
+    assert ep["muscles"].iloc[0] == "gluteus_medius_anterior_r;gluteus_medius_anterior_l;" \
+        "gluteus_medius_posterior_r;gluteus_medius_posterior_l"
+    assert ep["survived"].dtype == bool and ep["seed"].dtype == np.int64
+    # activation columns come from the traces: weakened muscles work harder
+    gm = ep[ep.target == "gluteus_medius"].set_index("level")["act_mean__gluteus_medius"]
+    assert gm.loc[0.4].mean() > gm.loc[1.0].mean()
+    # traces: time_s, phase, one float32 column per muscle
+    tr_path = out / "traces" / f"{ep.episode_id.iloc[0]}.parquet"
+    import pyarrow.parquet as pq
+
+    schema = pq.read_schema(tr_path)
+    assert schema.names == ["time_s", "phase"] + FakeCharacter().muscle_names
+    assert str(schema.field("soleus_r").type) == "float"
+    assert read_traces(tr_path).activations.shape == (24, 12)
+    # tolerance: gm fails below 0.5 (seeds straddle nothing at 0.6/0.4), plantar flexors below 0.7
+    tol = pd.read_csv(out / "tolerance.csv").set_index("target")
+    assert tol.loc["gluteus_medius", "tolerated_level"] == 0.6
+    assert tol.loc["gluteus_medius", "first_failing_level"] == 0.4
+    assert tol.loc["plantar_flexors", "tolerated_level"] == 0.8
+    assert tol.loc["plantar_flexors", "first_failing_level"] == 0.6
+    assert tol.loc["plantar_flexors", "success_1.0"] == 2 and tol.loc["plantar_flexors", "frames_1.0"] == 60
+    assert bool(tol.loc["plantar_flexors", "complete"])
+    man = json.loads((out / "manifest.json").read_text())
+    for key in ("deficit_version", "git_commit", "config", "files", "libraries", "seeds", "start_time",
+                "end_time", "fingerprint", "groups"):
+        assert key in man, key
+    assert man["complete"] and man["seeds"] == {"walk": [0, 1]} and man["libraries"]["pybullet"] == "3.2.7"
+    assert man["groups"]["hip_flexors"] == ["iliopsoas_r", "iliopsoas_l"] and list(man["groups"]) == groups
+    assert not list((out / "parts").glob("*.json")), "a complete sweep folds its parts into episodes.parquet"
+    # rerun of a complete sweep runs nothing and changes no number
+    s2 = run_sweep(make_exp(), out, episode_fn=FAKE, character=FakeCharacter())
+    assert (s2.ran, s2.skipped) == (0, 16)
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "episodes.parquet"), ep)
+
+
+def test_tolerance_definitions():
+    cfgs, rows = [], []
+    # success per level over 2 seeds: 1.0 ok, 0.8 ok, 0.6 one fails, 0.4 ok again (non-monotone)
+    outcome = {1.0: [1, 1], 0.8: [1, 1], 0.6: [1, 0], 0.4: [1, 1]}
+    for L, succ in outcome.items():
+        for seed, ok in enumerate(succ):
+            c = EpisodeConfig(motion="m", strength={"a": L}, target="a", level=L, seed=seed)
+            cfgs.append(c)
+            rows.append({"motion": "m", "target": "a", "side": "both", "level": L, "seed": seed,
+                         "success": bool(ok), "survived_frames": 60 if ok else 30, "clip_frames": 60})
+    df = pd.DataFrame(rows)
+    t = tolerance_table(df, cfgs).iloc[0]
+    assert t.tolerated_level == 0.8 and t.first_failing_level == 0.6 and t.complete
+    assert t["frames_0.6"] == 45 and t["success_0.6"] == 1 and t["success_0.4"] == 2
+    # highest level fails: nothing tolerated
+    t = tolerance_table(df.assign(success=df.level != 1.0), cfgs).iloc[0]
+    assert math.isnan(t.tolerated_level) and t.first_failing_level == 1.0
+    # all succeed: tolerated is the lowest level, nothing fails
+    t = tolerance_table(df.assign(success=True), cfgs).iloc[0]
+    assert t.tolerated_level == 0.4 and math.isnan(t.first_failing_level)
+    # in progress: 0.6 half done and no failure yet -> walk stops there, no failing level yet
+    part = df[~((df.level == 0.6) & (df.seed == 1))].assign(success=True)
+    t = tolerance_table(part[part.level >= 0.6], cfgs).iloc[0]
+    assert t.tolerated_level == 0.8 and math.isnan(t.first_failing_level) and not t.complete
+
+
+def test_interrupt_then_resume_runs_only_missing(tmp_path):
+    out = tmp_path / "r"
+    exp = make_exp()
+    seen = []
+
+    def stop_after_5(done, total, row):
+        if row is not None:
+            seen.append(row["episode_id"])
+            if len(seen) == 5:
+                raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(exp, out, episode_fn=FAKE, character=FakeCharacter(), progress=stop_after_5)
+    assert len(list((out / "parts").glob("*.json"))) == 5
+    partial = pd.read_parquet(out / "episodes.parquet")  # consolidated on the way out
+    assert len(partial) == 5
+    df, tol = consolidate(out)  # what a report of a sweep in progress calls
+    assert len(df) == 5 and not tol["complete"].any()
+    assert json.loads((out / "manifest.json").read_text())["runs"][-1]["status"] == "interrupted"
+    ran = []
+    s = run_sweep(exp, out, episode_fn=FAKE, character=FakeCharacter(),
+                  progress=lambda d, t, r: r is not None and ran.append(r["episode_id"]))
+    assert (s.skipped, s.ran) == (5, 11)
+    assert not set(ran) & set(seen)
+    pd.testing.assert_frame_equal(numbers(s.episodes), numbers(reference(exp)))
+
+
+def test_errors_and_divergence_are_failures_and_sweep_goes_on(tmp_path):
+    exp = make_exp(groups=["gluteus_medius", "plantar_flexors", "hip_flexors", "trunk"], levels=[1.0, 0.5], seeds=1,
+                   options={"raise_for": ["gluteus_medius"], "nan_for": ["plantar_flexors"],
+                            "diverge_for": ["hip_flexors"], "crash_for": ["trunk"]})
+    s = run_sweep(exp, tmp_path / "r", episode_fn=FAKE, character=FakeCharacter(), workers=2)
+    ep = s.episodes.set_index(["target", "level"])
+    assert s.ran == 8
+    assert (ep.loc["gluteus_medius", "fall_reason"] == "error:RuntimeError").all()
+    assert (ep.loc["plantar_flexors", "fall_reason"] == "diverged").all()
+    assert (ep.loc["hip_flexors", "fall_reason"] == "diverged").all()
+    assert ep.loc[("trunk", 0.5), "fall_reason"] == "error:WorkerDied"
+    assert ep.loc[("trunk", 1.0), "fall_reason"] == "" and ep.loc[("trunk", 1.0), "success"]
+    assert not ep.loc[["gluteus_medius", "plantar_flexors", "hip_flexors"], "success"].any()
+    assert s.failed == 7
+    errors = json.loads((tmp_path / "r" / "errors.json").read_text())
+    assert any("boom" in v for v in errors.values())
+
+
+def test_hung_episode_times_out_and_sweep_goes_on(tmp_path):
+    exp = make_exp(groups=["trunk", "hip_flexors"], levels=[1.0, 0.5], seeds=1, options={"hang_for": ["trunk"]})
+    t0 = time.perf_counter()
+    s = run_sweep(exp, tmp_path / "r", episode_fn=FAKE, character=FakeCharacter(), workers=1, episode_timeout_s=1.0)
+    assert time.perf_counter() - t0 < 30
+    ep = s.episodes.set_index(["target", "level"])["fall_reason"]
+    assert ep[("trunk", 0.5)] == "error:Timeout"
+    assert ep[("trunk", 1.0)] == "" and ep[("hip_flexors", 0.5)] == "" and s.ran == 4
+
+
+def test_foreign_or_unknown_directory_refused(tmp_path):
+    out = tmp_path / "r"
+    run_sweep(make_exp(seeds=1), out, episode_fn=FAKE, character=FakeCharacter())
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    with pytest.raises(SweepError, match="different sweep"):
+        run_sweep(make_exp(seeds=1, levels=[1.0, 0.5]), out, episode_fn=FAKE, character=FakeCharacter())
+    after = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert before == after, "a refused sweep must not touch the directory"
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    with pytest.raises(SweepError, match="not empty"):
+        run_sweep(make_exp(seeds=1), other, episode_fn=FAKE, character=FakeCharacter())
+    assert sorted(p.name for p in other.iterdir()) == ["notes.txt"]
+
+
+def test_missing_clip_is_refused_before_any_episode(tmp_path):
+    clip = tmp_path / "mine.bvh"
+    clip.write_text("HIERARCHY\n")
+    exp = apply_overrides(None, motions=[str(clip)], groups=["trunk"], levels=[1.0])
+    clip.unlink()  # gone between validation and the run
+    with pytest.raises(SweepError, match="mine.bvh"):
+        run_sweep(exp, tmp_path / "r", character=FakeCharacter())  # the real episode function
+    assert not (tmp_path / "r").exists()
+
+
+def test_two_workers_and_dask_give_identical_results(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    exp = make_exp(seeds=2)
+    one = run_sweep(exp, tmp_path / "w1", episode_fn=FAKE, character=FakeCharacter(), workers=1)
+    two = run_sweep(exp, tmp_path / "w2", episode_fn=FAKE, character=FakeCharacter(), workers=2)
+    pd.testing.assert_frame_equal(numbers(one.episodes), numbers(two.episodes))
+    pd.testing.assert_frame_equal(numbers(one.episodes), numbers(reference(exp)))
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None, silence_logs=40) as cluster:
+        dk = run_sweep(exp, tmp_path / "dask", episode_fn=fake_episode, character=FakeCharacter(),
+                       scheduler=cluster.scheduler_address)
+        assert dk.ran == 16
+        # the command line's --scheduler, against the same cluster
+        from typer.testing import CliRunner
+        import typer
+
+        from deficit.cli.sweep import sweep
+
+        app = typer.Typer()
+        app.command()(sweep)
+        r = CliRunner().invoke(app, ["--motion", "walk", "--group", "gluteus_medius", "--group", "plantar_flexors",
+                                     "--levels", "1,0.8,0.6,0.4", "--seeds", "2", "--out", str(tmp_path / "cli"),
+                                     "--scheduler", cluster.scheduler_address, "--episode-fn", FAKE,
+                                     "--character", "test_sweep:FakeCharacter"])
+        assert r.exit_code == 0, r.output
+    pd.testing.assert_frame_equal(numbers(one.episodes), numbers(pd.read_parquet(tmp_path / "cli" / "episodes.parquet")))
+    pd.testing.assert_frame_equal(numbers(one.episodes), numbers(dk.episodes))
+    for eid in one.episodes.episode_id[:3]:
+        a = read_traces(tmp_path / "w1" / "traces" / f"{eid}.parquet")
+        b = read_traces(tmp_path / "dask" / "traces" / f"{eid}.parquet")
+        assert np.array_equal(a.activations, b.activations) and a.muscle_names == b.muscle_names
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "w1" / "tolerance.csv"),
+                                  pd.read_csv(tmp_path / "dask" / "tolerance.csv"))
+
+
+def _cli_cmd(out, *extra):
+    return [sys.executable, "-c", "from deficit.cli import main; main()", "sweep", "--motion", "walk", "--group", "gluteus_medius",
+            "--group", "plantar_flexors", "--levels", "1,0.8,0.6,0.4,0.2", "--seeds", "3", "--workers", "2",
+            "--out", str(out), "--episode-fn", FAKE, "--character", "test_sweep:FakeCharacter", *extra]
+
+
+def _wait_parts(parts: Path, n: int, proc, timeout_s: float = 60.0) -> None:
+    deadline = time.time() + timeout_s
+    while time.time() < deadline and proc.poll() is None:
+        if parts.is_dir() and len(list(parts.glob("*.json"))) >= n:
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"the sweep did not store {n} episodes in time: {proc.poll()}")
+
+
+def test_ctrl_c_and_sigkill_subprocess_then_resume_runs_only_the_rest(tmp_path):
+    out = tmp_path / "r"
+    parts = out / "parts"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), str(ROOT)]), "FAKE_EPISODE_SLEEP_S": "0.25"}
+    popen = dict(env=env, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    # 1. Ctrl-C (SIGINT to the whole process group, as a terminal sends it)
+    proc = subprocess.Popen(_cli_cmd(out), **popen)
+    _wait_parts(parts, 3, proc)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err.decode()[-2000:]
+    assert b"rerun the same command to resume" in err
+    after_int = {p.stem for p in parts.glob("*.json")}
+    assert len(pd.read_parquet(out / "episodes.parquet")) == len(after_int)  # consolidated on the way out
+    # 2. SIGKILL: no clean-up at all
+    proc = subprocess.Popen(_cli_cmd(out), **popen)
+    _wait_parts(parts, len(after_int) + 4, proc)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(10)
+    assert proc.returncode == -signal.SIGKILL
+    done_before = {p.stem for p in parts.glob("*.json")}
+    assert after_int < done_before and len(done_before) < 30, len(done_before)
+    # nothing stored is partial: every part parses; a consolidated table, if any, reads fully
+    for p in parts.glob("*.json"):
+        json.loads(p.read_text())
+    assert len(pd.read_parquet(out / "episodes.parquet")) <= len(done_before)
+    time.sleep(0.6)  # orphaned workers finish their episode and exit (they never write)
+    # 3. the same command again runs only the rest
+    r = subprocess.run(_cli_cmd(out, "--json"), env={**env, "FAKE_EPISODE_SLEEP_S": "0"}, cwd=tmp_path,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout[: r.stdout.rindex("}") + 1])
+    assert summary["skipped"] == len(done_before)
+    assert summary["ran"] == 30 - len(done_before)
+    ep = pd.read_parquet(out / "episodes.parquet")
+    assert len(ep) == 30 and ep.episode_id.is_unique
+    runs = json.loads((out / "manifest.json").read_text())["runs"]
+    assert [x["status"] for x in runs] == ["interrupted", "running", "complete"]  # the killed run never finished
+    clean = reference(apply_overrides(None, motions=["walk"], groups=["gluteus_medius", "plantar_flexors"],
+                                      levels=[1, 0.8, 0.6, 0.4, 0.2], seeds=3))
+    pd.testing.assert_frame_equal(numbers(ep), numbers(clean))
+
+
+def test_cli_errors_and_json(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+    import typer
+
+    from deficit.cli.sweep import sweep
+
+    monkeypatch.chdir(tmp_path)
+    app = typer.Typer()
+    app.command()(sweep)
+    run = CliRunner().invoke
+    base = ["--episode-fn", FAKE, "--character", "test_sweep:FakeCharacter"]
+    r = run(app, ["--help"])
+    assert r.exit_code == 0 and "deficit sweep --motion walk" in r.output
+    r = run(app, ["--motion", "walk", "--group", "gluteus_medus", *base])
+    assert r.exit_code == 2 and "closest: gluteus_medius" in r.output
+    r = run(app, ["--motion", "walk", "--group", "trunk", "--levels", "1,1.5", *base])
+    assert r.exit_code == 2 and "1.5 is outside [0, 1]" in r.output
+    r = run(app, ["--config", "nope.yaml", *base])
+    assert r.exit_code == 2 and "nope.yaml: experiment file not found" in r.output
+    r = run(app, ["--motion", "wlak", "--group", "trunk", *base])
+    assert r.exit_code == 2 and "Did you mean walk" in r.output
+    r = run(app, ["--motion", "walk", "--group", "trunk", "--policy", "missing.pt", *base])
+    assert r.exit_code == 2 and "policy file 'missing.pt' not found" in r.output
+    r = run(app, ["--motion", "walk", "--group", "trunk", "--levels", "1,0.5", "--out", "o", "--json", *base])
+    assert r.exit_code == 0, r.output
+    js = json.loads(r.stdout[: r.stdout.index("\n}\n") + 2])
+    assert js["total"] == 2 and js["ran"] == 2 and js["tolerance"][0]["target"] == "trunk"
+    assert (tmp_path / "o" / "tolerance.csv").is_file()
+
+
+def test_bench_sweep_reports_throughput(monkeypatch):
+    from deficit.bench_sweep import bench_sweep
+
+    monkeypatch.setenv("FAKE_EPISODE_BUSY_S", "0.15")
+    r = bench_sweep("walk", "trunk", episodes=2, duration_s=None, episode_fn=FAKE, character=FakeCharacter())
+    for n in (1, 2):
+        w = r["workers"][n]
+        assert w["episodes_per_min"] > 0 and w["sim_s_per_wall_s_per_worker"] > 0 and w["startup_s"] >= 0
+    # 2 CPU-bound episodes of 0.15 s: one worker cannot exceed 400/min. (The speedup itself is
+    # not asserted here: the 2 cores are shared; test_real_two_workers_throughput measures it.)
+    assert r["workers"][1]["episodes_per_min"] < 400
+    assert r["speedup"] == pytest.approx(r["workers"][2]["episodes_per_min"] / r["workers"][1]["episodes_per_min"], rel=1e-2)
+
+
+# --------------------------------------------------------------------------------------------
+# Real episodes (deficit.sim.run_episode)
+
+
+def _real_available():
+    try:
+        from deficit.sim import run_episode  # noqa: F401
+        from deficit.model import load_character  # noqa: F401
+    except Exception as e:  # not written yet
+        return False, str(e)
+    return True, ""
+
+
+needs_sim = pytest.mark.skipif(not _real_available()[0], reason="deficit.sim.run_episode not available yet")
+
+
+@needs_sim
+def test_real_one_episode_sweep(tmp_path):
+    from deficit.model import load_character
+
+    ch = load_character("humanoid")
+    exp = apply_overrides(None, motions=["walk"], groups=["gluteus_medius"], levels=[0.6], seeds=1, duration_s=0.5)
+    s = run_sweep(exp, tmp_path / "r", workers=1)
+    assert (s.ran, s.failed) == (1, 0), s.errors
+    row = s.episodes.iloc[0]
+    assert row.sim_time_s > 0 and row.clip_frames == 15 and 0 <= row.survived_frames <= 15
+    assert row.muscles == ";".join(ch.resolve("gluteus_medius", "both"))
+    assert np.isfinite(row["act_mean__gluteus_medius"]) and np.isfinite(row.effort)
+    tr = read_traces(tmp_path / "r" / "traces" / f"{row.episode_id}.parquet")
+    assert tr.muscle_names == list(ch.muscle_names)
+    man = json.loads((tmp_path / "r" / "manifest.json").read_text())
+    assert man["files"]["model"] and man["files"]["clips"] and man["files"]["policies"]
+
+
+@needs_sim
+@pytest.mark.slow
+def test_real_sweep_determinism_across_workers_and_resume(tmp_path):
+    from deficit.model import load_character
+
+    from deficit.motion.clips import available_builtins
+
+    ch = load_character("humanoid")
+    motion = "balance" if "balance" in available_builtins() else available_builtins()[0]
+    exp = apply_overrides(None, motions=[motion], groups=["gluteus_medius"], levels=[1.0, 0.4], seeds=1,
+                          duration_s=2.0)
+    a = run_sweep(exp, tmp_path / "a", workers=2)
+    assert a.ran == 2 and a.failed == 0, a.errors
+    ep = a.episodes
+    assert (ep.sim_time_s > 0).all() and (ep.clip_frames > 0).all()
+    tr = read_traces(tmp_path / "a" / "traces" / f"{ep.episode_id[0]}.parquet")
+    assert tr.muscle_names == list(ch.muscle_names) and tr.activations.shape[0] > 10
+    b = run_sweep(exp, tmp_path / "b", workers=1)
+    pd.testing.assert_frame_equal(numbers(a.episodes), numbers(b.episodes))
+    again = run_sweep(exp, tmp_path / "a", workers=2)
+    assert (again.ran, again.skipped) == (0, 2)
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None, silence_logs=40) as cluster:
+        dk = run_sweep(exp, tmp_path / "dask", scheduler=cluster)
+    pd.testing.assert_frame_equal(numbers(a.episodes), numbers(dk.episodes))
+    for eid in a.episodes.episode_id:
+        ta = read_traces(tmp_path / "a" / "traces" / f"{eid}.parquet")
+        td = read_traces(tmp_path / "dask" / "traces" / f"{eid}.parquet")
+        assert np.array_equal(ta.activations, td.activations)

@@ -1,0 +1,153 @@
+"""Tracking layer: our kinematics against PyBullet, and torque-only episodes (issue 4, section 5)."""
+import numpy as np
+import pybullet
+import pytest
+from pybullet_utils.bullet_client import BulletClient
+
+from deficit.control.kinematics import Kinematics, inertia_from_pybullet, quat_to_mat, state_velocity
+from deficit.control.tracking import REALISTIC_LIMITS, TrackingLayer, run_torque_only, torque_limit_vector
+from deficit.model.humanoid import humanoid_spec, load_humanoid, make_world
+from deficit.model.state import StateIO
+from deficit.motion.authored import balance_clip, jumping_jack_clip
+
+
+@pytest.fixture(scope="module")
+def balance():
+    return balance_clip()
+
+
+@pytest.fixture(scope="module")
+def jack():
+    return jumping_jack_clip()
+
+
+@pytest.fixture(scope="module")
+def world():
+    p = BulletClient(pybullet.DIRECT)
+    make_world(p)
+    body = load_humanoid(p)
+    spec = humanoid_spec()
+    yield p, body, spec, StateIO(p, body, spec)
+    p.disconnect()
+
+
+def _random_state(io, rng):
+    qs, qd = [], []
+    for j in io.joints:
+        if j.kind == "spherical":
+            q = rng.normal(size=4)
+            qs.append(q / np.linalg.norm(q))
+            qd.append(rng.normal(size=3))
+        else:
+            qs.append(rng.uniform(-1.5, 0.0))
+            qd.append(rng.normal())
+    bq = rng.normal(size=4)
+    io.reset([0.3, 1.2, -0.2], bq / np.linalg.norm(bq), qs, base_lin_vel=rng.normal(size=3),
+             base_ang_vel=rng.normal(size=3), joint_qd=qd)
+    return io.read()
+
+
+def test_kinematics_match_pybullet(world):
+    p, body, spec, io = world
+    kin = Kinematics(spec, inertia_from_pybullet(p, body, spec))
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        s = _random_state(io, rng)
+        F = kin.fk_state(s)
+        v = state_velocity(s)
+        Jv, Jw = F.body_jacobians()
+        ls = p.getLinkStates(body, list(range(15)), computeLinkVelocity=1, computeForwardKinematics=1)
+        ke = 0.0
+        for i in range(15):
+            np.testing.assert_allclose(F.com[i + 1], ls[i][0], atol=1e-6)
+            np.testing.assert_allclose(F.pos[i + 1], ls[i][4], atol=1e-6)
+            np.testing.assert_allclose(Jv[i + 1] @ v, ls[i][6], atol=1e-6)
+            np.testing.assert_allclose(Jw[i + 1] @ v, ls[i][7], atol=1e-6)
+            R = quat_to_mat(np.array(ls[i][5]))
+            I = R @ kin.inertia_local[i + 1] @ R.T
+            w, lv = np.array(ls[i][7]), np.array(ls[i][6])
+            ke += 0.5 * kin.mass[i + 1] * lv @ lv + 0.5 * w @ I @ w
+        assert abs(0.5 * v @ F.mass_matrix() @ v - ke) < 1e-4 * ke
+        np.testing.assert_allclose(F.mass_matrix(), F.mass_matrix_numpy(), atol=1e-10)
+        Jv, _ = F.body_jacobians()
+        np.testing.assert_allclose(F.com_jacobian(), np.einsum("b,bij->ij", kin.mass, Jv) / kin.total_mass, atol=1e-12)
+
+
+def test_torque_limits_vector():
+    lim = torque_limit_vector(REALISTIC_LIMITS)
+    names = humanoid_spec().dof_names
+    assert lim[names.index("right_knee")] == 80 and lim[names.index("left_hip.z")] == 90
+    assert lim[names.index("neck.x")] == 20 and lim[names.index("right_elbow")] == 20
+
+
+def test_balance_single_leg_torque_only(balance):
+    """Into single-leg stance and ~1.5 s on the right leg, from a perturbed start, torques only."""
+    r = run_torque_only(TrackingLayer(balance), seed=1, hold_s=0.0, duration_s=4.6)
+    assert r["survived"] and r["achieved"], r["fall_reason"]
+    assert r["t_end_s"] >= 4.59
+    assert r["mean_ee_dev_m"] < 0.1
+    assert r["flights"] == []
+
+
+def test_zero_torque_collapses(balance):
+    """The same runner reports a fall when the layer's torques are not applied (tests can fail)."""
+    r = run_torque_only(TrackingLayer(balance), seed=1, hold_s=0.0, duration_s=2.0, torque_scale=0.0)
+    assert not r["survived"]
+    assert r["t_end_s"] < 1.5
+
+
+def test_reference_pose_and_reset(world, balance):
+    p, body, spec, io = world
+    layer = TrackingLayer(balance)
+    layer.reset(p, body, io, np.random.default_rng(0))
+    s = io.read()
+    pos, quat, joints = layer.reference_pose(0.0)
+    assert np.linalg.norm(np.asarray(s.base_pos) - pos) < 0.02
+    tau = layer.desired_torques(p, body, io, s, 0.0)
+    assert tau.shape == (28,) and np.all(np.isfinite(tau))
+
+
+def _tilt_deg(quat) -> float:
+    """Angle between the pelvis's up axis and the world's up (Y)."""
+    return float(np.degrees(np.arccos(np.clip(quat_to_mat(np.asarray(quat))[1, 1], -1.0, 1.0))))
+
+
+def test_jumping_jack_first_hop_leaves_ground_and_lands_upright(jack):
+    """First hop (feet together -> apart): both feet off >= 0.05 s, lands, stays upright, tracks."""
+    t_land_clip = [s[0] for s in jack.segments if s[2] == "absorb"][0]
+    layer = TrackingLayer(jack)
+    r = run_torque_only(layer, seed=0, hold_s=0.0, duration_s=t_land_clip + 0.45, frames_at=(t_land_clip + 0.4,))
+    assert r["survived"] and r["achieved"], r["fall_reason"]
+    assert len(r["flights"]) >= 1 and r["flights"][0][2] >= 0.05, r["flights"]
+    state = r["frames"][t_land_clip + 0.4]
+    assert _tilt_deg(state.base_quat) < 10.0
+    # landed with the feet apart, under the body
+    F = layer.kin.fk_state(state)
+    ra, la = F.pos[layer.kin.body_index["right_ankle"]], F.pos[layer.kin.body_index["left_ankle"]]
+    assert ra[2] - la[2] > 0.45
+    assert abs(F.com_total[0] - 0.5 * (ra[0] + la[0]) - 0.045) < 0.06
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("clip_fn", [balance_clip, jumping_jack_clip])
+def test_full_clip_ten_seeds(clip_fn):
+    clip = clip_fn()
+    ok = 0
+    for seed in range(10):
+        r = run_torque_only(TrackingLayer(clip), seed=seed, hold_s=1.0)
+        hops_ok = True
+        if clip.name == "jumping_jack":
+            hops_ok = sum(1 for _, _, d in r["flights"] if d >= 0.05) >= 6
+        ok += bool(r["success"] and hops_ok)
+    assert ok >= 9
+
+
+@pytest.mark.slow
+def test_jumping_jack_ten_seeds_torques_085():
+    """Muscles realize the torques with ~5-15% error: the jumping jack survives 15% less torque."""
+    clip = jumping_jack_clip()
+    ok = 0
+    for seed in range(10):
+        r = run_torque_only(TrackingLayer(clip), seed=seed, hold_s=1.0, torque_scale=0.85)
+        ok += bool(r["success"] and sum(1 for _, _, d in r["flights"] if d >= 0.05) >= 6)
+    assert ok >= 9
