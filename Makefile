@@ -28,3 +28,7 @@ bench:
 
 clean:
 	rm -rf $(VENV) build *.egg-info
+
+.PHONY: reproduce-thesis
+reproduce-thesis:
+	$(BIN)/python -m deficit.thesis --out results/thesis --workers 2

@@ -344,3 +344,96 @@ def warmup() -> None:
     G, length = layer.moment_arms_fast(pos, quat)
     st = layer.muscle_state(length, 0.0)
     StaticOptimization(layer.ndof, layer.M).solve(np.zeros(layer.ndof), G, st.active_capacity_n, st.passive_n)
+    bounded_ridge(np.ones((2, 3)), np.ones(2), 1e-3, np.zeros(3), np.ones(3), np.zeros(3), 1e-7, 5)
+
+
+@njit(cache=True)
+def active_set_ridge(A, b, eps, lo, hi, a0, tol, max_iter):
+    """min ½|A a - b|² + ½ eps |a|²  s.t. lo <= a <= hi by a primal active-set method.
+
+    Warm-started from a0 (its variables at a bound form the initial working set), so consecutive
+    steps, whose optimal sets differ by a few muscles, take a few iterations. Each iteration solves
+    the free variables exactly: a_F = A_Fᵀ (A_F A_Fᵀ + eps I)⁻¹ (b - A_B a_B), an n×n system.
+    Returns (a, iterations).
+    """
+    n, M = A.shape
+    a = np.minimum(np.maximum(a0, lo), hi)
+    state = np.zeros(M, dtype=np.int64)  # 0 free, -1 at lower, +1 at upper bound
+    for j in range(M):
+        if a[j] <= lo[j] + 1e-12:
+            state[j] = -1
+            a[j] = lo[j]
+        elif a[j] >= hi[j] - 1e-12:
+            state[j] = 1
+            a[j] = hi[j]
+    bmax = 1.0
+    for i in range(n):
+        bmax = max(bmax, abs(b[i]))
+    it = 0
+    for it in range(1, max_iter + 1):
+        nf = 0
+        for j in range(M):
+            if state[j] == 0:
+                nf += 1
+        idx = np.empty(nf, dtype=np.int64)
+        k = 0
+        r = b.copy()
+        for j in range(M):
+            if state[j] == 0:
+                idx[k] = j
+                k += 1
+            else:
+                for i in range(n):
+                    r[i] -= A[i, j] * a[j]
+        K = np.zeros((n, n))
+        for kk in range(nf):
+            j = idx[kk]
+            for i in range(n):
+                aij = A[i, j]
+                if aij != 0.0:
+                    for i2 in range(n):
+                        K[i, i2] += aij * A[i2, j]
+        for i in range(n):
+            K[i, i] += eps
+        z = np.linalg.solve(K, r)
+        # candidate free values and the longest feasible step towards them
+        t = 1.0
+        cand = np.empty(nf)
+        for kk in range(nf):
+            j = idx[kk]
+            v = 0.0
+            for i in range(n):
+                v += A[i, j] * z[i]
+            cand[kk] = v
+            d = v - a[j]
+            if v < lo[j] and d < 0.0:
+                t = min(t, (lo[j] - a[j]) / d)
+            elif v > hi[j] and d > 0.0:
+                t = min(t, (hi[j] - a[j]) / d)
+        if t < 1.0:
+            for kk in range(nf):
+                j = idx[kk]
+                a[j] = a[j] + t * (cand[kk] - a[j])
+                if a[j] <= lo[j] + 1e-12 and cand[kk] < lo[j]:
+                    a[j] = lo[j]
+                    state[j] = -1
+                elif a[j] >= hi[j] - 1e-12 and cand[kk] > hi[j]:
+                    a[j] = hi[j]
+                    state[j] = 1
+            continue
+        for kk in range(nf):
+            a[idx[kk]] = cand[kk]
+        # multipliers of the bound variables: release those with the wrong sign
+        res = A @ a - b
+        released = 0
+        for j in range(M):
+            if state[j] != 0:
+                g = eps * a[j]
+                for i in range(n):
+                    g += A[i, j] * res[i]
+                if (state[j] == -1 and g < -tol * bmax) or (state[j] == 1 and g > tol * bmax):
+                    state[j] = 0
+                    released += 1
+        if released == 0:
+            break
+    return a, it

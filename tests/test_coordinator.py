@@ -92,3 +92,17 @@ def test_network_learns_to_coordinate(character, layer):
     net2 = NetworkCoordinator.from_config(character, net.config(), net.state_dict())
     x = (data.tau_des[0], np.zeros((28, layer.M)), np.ones(layer.M), np.zeros(layer.M))
     assert np.allclose(net.solve(*x).activation, net2.solve(*x).activation, atol=1e-5)
+
+
+def test_active_set_agrees_with_projected_newton(layer, problem):
+    from deficit._kernels import active_set_ridge, bounded_ridge
+
+    G, cap, pas, rng = problem
+    A = np.ascontiguousarray(G * cap)
+    for _ in range(3):
+        b = rng.normal(0, 30, 28)
+        lo, hi = np.zeros(layer.M), np.ones(layer.M)
+        a1, _ = active_set_ridge(A, b, 1e-3, lo, hi, np.zeros(layer.M), 1e-9, 500)
+        a2, _ = bounded_ridge(A, b, 1e-3, lo, hi, np.zeros(layer.M), 1e-10, 500)
+        f = lambda x: 0.5 * np.sum((A @ x - b) ** 2) + 0.5e-3 * x @ x  # noqa: E731
+        assert abs(f(a1) - f(a2)) <= 1e-3 * f(a2) + 1e-9

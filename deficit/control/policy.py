@@ -102,10 +102,13 @@ def default_policy(motion: str, character: Character, coordinator: str | None = 
     """The built-in policy of a motion: DeepMimic walk layer, or the tracking layer for other clips."""
     mid, src = motion_source(motion)
     kind = "deepmimic_walk" if mid == "walk" else "tracking"
-    layer = make_layer(kind, motion, {})
+    # walk: mass matrix and bias forces of the stable PD every 2nd step (120 Hz): measured torque-only
+    # 10/10 seeds walk 20 s, straighter paths than every step, ~15% faster
+    cfg = {"mass_matrix_every": 2, "bias_every": 2} if kind == "deepmimic_walk" else {}
+    layer = make_layer(kind, motion, cfg)
     coord_kind = coordinator or "static_optimization"
     coord = make_coordinator(coord_kind, character, {})
-    return _assemble(layer, coord, mid, sha256_file(src), {"trajectory_layer": {"kind": kind, "config": {}}})
+    return _assemble(layer, coord, mid, sha256_file(src), {"trajectory_layer": {"kind": kind, "config": cfg}})
 
 
 def _assemble(layer, coord, mid, clip_sha, meta) -> Policy:

@@ -166,7 +166,7 @@ class TrackingLayer:
         self,
         reference: ReferenceTrajectory,
         gain_scale: float = 1.0,
-        flight_gain_scale: float = 2.0,
+        flight_gain_scale: float = 3.0,
         com_kp: float = 60.0,
         com_kd: float = 14.0,
         height_kp: float = 150.0,
@@ -186,6 +186,8 @@ class TrackingLayer:
         early_takeoff: float = 0.0,
         drift_gain: float | None = None,
         drift_vmax: float = 0.05,
+        place_abs: float = 0.5,
+        place_abs_max: float = 0.03,
     ):
         self.reference = reference
         self.name = f"tracking:{reference.name}"
@@ -196,6 +198,7 @@ class TrackingLayer:
             foot_placement=foot_placement, cop_margin=cop_margin, contact_height_m=contact_height_m,
             late_takeoff_s=late_takeoff_s, placement_kv=placement_kv, placement_gain=placement_gain,
             am_gain=am_gain, early_takeoff=early_takeoff, drift_gain=drift_gain, drift_vmax=drift_vmax,
+            place_abs=place_abs, place_abs_max=place_abs_max,
         )
         if am_gain is None:  # angular-momentum damping through the centre of pressure: jumps only
             c = reference.contacts
@@ -543,6 +546,10 @@ class TrackingLayer:
                 sole = F.pos[fb] + F.R[fb] @ SOLE_POINT
                 # foot relative to the COM: clip vs actual, plus a velocity (Raibert-style) term
                 delta = (ref.soles[i, si] - ref.com[i]) - (sole - c) + pr["placement_kv"] * (cv - ref.com_vel[i])
+                if pr["place_abs"] > 0.0:
+                    # land a little toward the clip's absolute spot (undoes drift over the hops)
+                    c_land = c + cv * tl
+                    delta[[0, 2]] += np.clip(pr["place_abs"] * (ref.com[j] - c_land)[[0, 2]], -pr["place_abs_max"], pr["place_abs_max"])
                 delta[1] = 0.0
             deltas[sd] = delta
             L = 0.85

@@ -13,6 +13,13 @@ How they are made (also in motions/README.md):
     needs it: over the middle of the right foot during the single-leg stance, between the
     feet otherwise. In the jumping jack's flight phases the centre of mass follows the ballistic
     parabola given by the take-off velocity of a constant-acceleration push.
+  * Jumping jack details that a torque-only tracking controller needs (measured, see
+    deficit.control.tracking): the push runs from a 0.14 m crouch and ends with the knees still
+    bent (pelvis 0.04 m below standing; a push ending on straight legs kicks the feet backward
+    and pitches the body forward), the legs tuck a little in flight (knees +0.6 rad at mid-flight,
+    hips half of that) so the feet clearly leave the ground, and the arms rise during the
+    feet-apart push with a growing speed (to half way at take-off, the rest in flight) so they do
+    not decelerate, and unload the legs, before take-off; they are lowered only from take-off.
 """
 from __future__ import annotations
 
@@ -340,7 +347,8 @@ def jumping_jack_clip(reps: int = 3, crouch_m: float = 0.14, push_s: float = 0.2
             frm, to = info
             arm0 = arm_push if to == "apart" else 1.0
             arm1 = arm_land if to == "apart" else 0.5  # lower the arms only from take-off
-            arm = arm0 + (arm1 - arm0) * (u if to != "apart" else 1 - (1 - u) ** 2)
+            # (feet-together hop: half way down in flight, starting and ending at rest)
+            arm = arm0 + (arm1 - arm0) * ((1 - (1 - u) ** 2) if to == "apart" else u * u * (3 - 2 * u))
             # joints blend from the take-off pose to the touch-down pose
             key0 = ("to", frm, to)
             if key0 not in takeoff_cache:
