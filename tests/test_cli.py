@@ -1,0 +1,67 @@
+"""The command line: every command has --help with an example; errors are clear (issue 2 §1, §4)."""
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from deficit.cli import app
+
+runner = CliRunner()
+
+COMMANDS = [["run"], ["train"], ["sweep"], ["report"], ["render"], ["model", "info"], ["model", "check"],
+            ["motion", "info"], ["motion", "retarget"], ["motion", "preview"], ["policy", "info"],
+            ["bench", "baseline"]]
+
+
+def test_top_level_help_lists_commands():
+    r = runner.invoke(app, ["--help"])
+    assert r.exit_code == 0
+    for c in ("run", "train", "sweep", "report", "render", "model", "motion", "policy", "bench"):
+        assert c in r.output
+
+
+@pytest.mark.parametrize("cmd", COMMANDS, ids=" ".join)
+def test_every_command_has_help_with_an_example(cmd):
+    r = runner.invoke(app, cmd + ["--help"], terminal_width=200)
+    assert r.exit_code == 0, r.output
+    assert "Example" in r.output and "deficit " in r.output, r.output
+
+
+def test_model_info_json_keys():
+    r = runner.invoke(app, ["model", "info", "--json"])
+    assert r.exit_code == 0
+    d = json.loads(r.output)
+    assert {"muscles", "groups", "dofs", "mass_kg"} <= set(d)
+    assert len(d["muscles"]) >= 100 and {"name", "groups", "side", "f0"} <= set(d["muscles"][0])
+    assert abs(d["mass_kg"] - 45.0) < 0.01 and len(d["dofs"]) == 28
+
+
+def test_model_check_json():
+    r = runner.invoke(app, ["model", "check", "--json"])
+    assert r.exit_code == 0
+    d = json.loads(r.output)
+    fs = d["full_strength"]
+    assert fs["right_hip.x"]["negative"] < -50 and fs["right_knee"]["positive"] > 50
+    gm = d["groups"]["gluteus_medius"]
+    assert gm["primary_axis"]["mean_moment_arm_m"] > 0.03
+    # weakening a group lowers the torque about its primary axis
+    assert gm["levels"]["0.2"]["right_hip.x"]["negative"] > gm["levels"]["0.6"]["right_hip.x"]["negative"] > fs["right_hip.x"]["negative"]
+
+
+def test_run_rejects_bad_strength_and_names():
+    r = runner.invoke(app, ["run", "--motion", "walk", "--strength", "gluteus_medus=0.5"])
+    assert r.exit_code == 2 and "gluteus_medius" in r.output
+    r = runner.invoke(app, ["run", "--motion", "walk", "--strength", "gluteus_medius=1.5"])
+    assert r.exit_code == 2 and "outside [0, 1]" in r.output
+    r = runner.invoke(app, ["run", "--motion", "no_such_clip"])
+    assert r.exit_code == 2 and "no_such_clip" in r.output
+
+
+def test_run_json_keys():
+    r = runner.invoke(app, ["run", "--motion", "balance", "--duration", "0.5", "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.output)
+    for k in ("survived_frames", "clip_frames", "success", "survived", "achieved", "fall_reason",
+              "tracking_error_rad", "group_activation"):
+        assert k in d
+    assert set(d["group_activation"]["gluteus_medius"]) == {"mean", "peak"}
