@@ -157,7 +157,7 @@ def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0,
     n_steps = int(round(duration / dt))
     rec_every = max(1, int(round(1.0 / (RECORD_HZ * dt))))
     coord_every = int(config.options.get("coordinator_every", policy.coordinator_every))
-    clip_frames = int(round(duration * RECORD_HZ))
+    clip_frames = int(math.floor(n_steps * dt * RECORD_HZ + 1e-6))  # frames of the simulated duration
     success_frames = config.success_frames if config.success_frames is not None else clip_frames
     recorder = Recorder(sim, layer, config, policy.loop, policy.cycle_s)
 

@@ -65,3 +65,9 @@ def test_gluteus_medius_at_60_percent_compensation(character):
     others = [names.index(m) for m in character.resolve("hip_abductors") if names.index(m) not in gm]
     rise = weak.traces.activations[:n, others].mean(0) - base.traces.activations[:n, others].mean(0)
     assert rise.max() > 0.0
+
+
+def test_survived_frames_equal_clip_frames_for_any_duration():
+    """A duration that is not a whole number of frames (0.53 s = 15.9 frames) still counts as success."""
+    r = run_episode(EpisodeConfig(motion="balance", seed=0, duration_s=0.53), traces=False)
+    assert r.survived and r.survived_frames == r.clip_frames == 15 and r.success

@@ -118,7 +118,10 @@ def _assemble(layer, coord, mid, clip_sha, meta) -> Policy:
                   cycle_s=float(ref.duration_s), clip_duration_s=float(ref.duration_s), meta=meta)
 
 
-def save_policy(path: str | Path, policy: Policy, character: Character, training: dict | None = None) -> Path:
+def save_policy(path: str | Path, policy: Policy, character: Character, training: dict | None = None,
+                alternates: dict | None = None) -> Path:
+    """Write a checkpoint. `alternates`: other coordinators (kind -> coordinator) stored beside the
+    default one and selectable with options {"coordinator": kind} / `--coordinator KIND`."""
     import torch
 
     coord = policy.coordinator
@@ -133,6 +136,9 @@ def save_policy(path: str | Path, policy: Policy, character: Character, training
                         "state_dict": coord.state_dict() if hasattr(coord, "state_dict") else None},
         "training": training or {},
         "versions": _versions(),
+        "alternates": {k: {"kind": c.kind, "config": c.config(),
+                           "state_dict": c.state_dict() if hasattr(c, "state_dict") else None}
+                       for k, c in (alternates or {}).items()},
     }
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -179,7 +185,7 @@ def load_policy(path: str | None, motion: str, character: Character, options: di
     if path is None:
         mid, _ = motion_source(motion)
         cand = builtin_policy_path(mid)
-        if mid in BUILTIN_MOTIONS and cand.exists() and options.get("coordinator") != "static_optimization":
+        if mid in BUILTIN_MOTIONS and cand.exists():
             path = str(cand)
         else:
             return default_policy(motion, character, options.get("coordinator"))
@@ -197,6 +203,10 @@ def load_policy(path: str | None, motion: str, character: Character, options: di
     layer = make_layer(tl["kind"], motion, tl.get("config", {}))
     co = ck["coordinator"]
     kind = options.get("coordinator") or co["kind"]
+    if kind != co["kind"] and kind in ck.get("alternates", {}):
+        co = ck["alternates"][kind]
+    if kind == "network" and co["kind"] != "network":
+        raise PolicyError(f"{path}: holds no trained network coordinator (train one with `deficit train`)")
     coord = make_coordinator(kind, character, co.get("config", {}) if kind == co["kind"] else {},
                              co.get("state_dict") if kind == co["kind"] else None)
     pol = _assemble(layer, coord, mid, clip_sha, {"trajectory_layer": tl, "checkpoint": str(path)})
