@@ -44,12 +44,12 @@ THESIS = [
     ThesisResult("walk_each:quadriceps", "walk, quadriceps femoris", 0.2, None, "", "4.3"),
     ThesisResult("walk_each:plantar_flexors", "walk, plantar flexors", 0.6, 0.4, "", "4.3"),
     ThesisResult("walk_together", "walk, all six groups together", 0.6, 0.4, "", "4.3"),
-    ThesisResult("balance_left_leg", "balance, left-leg group (hamstrings, psoas, iliacus, gastrocnemius)",
+    ThesisResult("balance_left_leg", "balance, left (raised) leg: hamstrings, psoas, iliacus, gastrocnemius",
                  0.6, 0.4, "", "4.4"),
-    ThesisResult("balance_right_leg", "balance, right-leg group (plantar flexors, tibialis anterior, "
-                 "gluteus medius and maximus, vastus medialis)", 1.0, 0.8, "40 of 65 at 80%", "4.4"),
+    ThesisResult("balance_right_leg", "balance, right (stance) leg: plantar flexors, tib. ant., glut. med./max., "
+                 "vastus med.", 1.0, 0.8, "alive 40 of 65 at 80%", "4.4"),
     ThesisResult("jumping_jack_shoulders", "jumping jacks, shoulder abductors", 0.2, None, "", "4.5.1"),
-    ThesisResult("jumping_jack_jump", "jumping jacks, plantar flexors + gluteus medius + tibialis anterior",
+    ThesisResult("jumping_jack_jump", "jumping jacks, plantar flexors + glut. med. + tib. ant.",
                  0.8, 0.6, "", "4.5.2"),
 ]
 
@@ -57,6 +57,25 @@ THESIS = [
 # hip flexors, and most robust to hip and knee extensor weakness.
 VDK_SENSITIVE = ["plantar_flexors", "gluteus_medius"]
 VDK_ROBUST = ["gluteus_maximus", "quadriceps", "hamstrings"]
+
+
+DISCUSSION = """<h4>Why results differ (discussion, not tuning)</h4><ul>
+<li><b>Different controllers.</b> The thesis trained MASS-style muscle policies per motion (24-32 GPU-hours).
+deficit drives its muscles with DeepMimic's walk policy (trained on torque motors) through exact static
+optimization, and a model-based tracking controller for balance and jumping jacks. A weakened muscle is
+compensated by whatever muscles can still produce the desired torque; no policy is retrained.</li>
+<li><b>The DeepMimic walk is hip- and knee-driven.</b> Torque-only, its ankles carry little (mean |τ| 6-7 N·m
+against hip 36-64 and knee 25-28 N·m), unlike human gait where the plantar flexors do the most work. So
+quadriceps and hamstring weakness ends walks earlier than in the thesis and plantar-flexor weakness later; this
+is also why the van der Krogt ranking is not reproduced.</li>
+<li><b>Non-monotonic outcomes.</b> The stable-PD walk is a chaotic closed loop: with 3 seeds a level can fail
+where a lower one succeeds (e.g. quadriceps 80% vs 60%). The tolerance rule requires every higher level to
+succeed, so a single early failure sets the tolerated level.</li>
+<li><b>Strength calibration.</b> deficit's forces are the literature's scaled by body mass and a factor 2.0
+(README): the healthy character has reserve that the thesis model (Lee 2019 forces on 61.4 kg) may not have.
+Balance on one leg needs far less than the muscles can give, so no weakness down to 20% ends it: the remaining
+synergists (gluteus minimus, TFL, hip rotators, other plantar flexors) take over.</li>
+</ul>"""
 
 
 def tolerance(rows, success_key: str = "success") -> tuple[float, float, dict]:
@@ -133,22 +152,25 @@ def comparison_html(table: list[dict]) -> str:
          "level also succeeding; <i>first failing</i>: the first level, going down, at which a seed failed. "
          "Frames are survived frames at 30 Hz (mean over seeds). Balance rows also give the thesis's own "
          f"criterion (alive for {BALANCE_ALIVE_FRAMES} frames). Differences are reported, not tuned away.</p>",
-         "<table><tr><th>§</th><th>experiment</th><th>thesis tolerated</th><th>thesis first failing</th>"
-         "<th>thesis frames</th><th>deficit tolerated</th><th>deficit first failing</th>"
-         "<th>deficit frames per level (successes)</th><th>agree?</th></tr>"]
+         "<table><tr><th>§</th><th>experiment</th><th>thesis<br>tolerated / fails</th>"
+         "<th>deficit<br>tolerated / fails</th><th>deficit frames<br>100·80·60·40·20%</th>"
+         "<th>seeds ok<br>100·80·60·40·20%</th><th></th></tr>"]
     for e in table:
-        frames = ", ".join(f"{100 * float(L):.0f}%: {v:.0f} ({e['ours_successes'][L]})"
-                           for L, v in e.get("ours_frames", {}).items())
-        ours_tol = _fmt(e.get("ours_tolerated"))
-        ours_fail = _fmt(e.get("ours_first_failing"))
+        levels = list(e.get("ours_frames", {}))
+        frames = "·".join(f"{e['ours_frames'][L]:.0f}" for L in levels)
+        oks = "·".join(e["ours_successes"][L].split("/")[0] for L in levels)
+        ours = f"{_fmt(e.get('ours_tolerated'))} / {_fmt(e.get('ours_first_failing'))}"
         if "ours_tolerated_65" in e:
-            ours_tol += f" (alive {BALANCE_ALIVE_FRAMES}: {_fmt(e['ours_tolerated_65'])})"
-            ours_fail += f" (alive {BALANCE_ALIVE_FRAMES}: {_fmt(e['ours_first_failing_65'])})"
+            ours += (f"<br><small>alive {BALANCE_ALIVE_FRAMES}: {_fmt(e['ours_tolerated_65'])} / "
+                     f"{_fmt(e['ours_first_failing_65'])}</small>")
+        thesis = f"{_fmt(e['thesis_tolerated'])} / {_fmt(e['thesis_first_failing'])}"
+        if e["thesis_frames"]:
+            thesis += f"<br><small>{html.escape(e['thesis_frames'])}</small>"
         agree = {True: "agree", False: "<b>differ</b>", None: "not run"}[e["agree"]]
-        h.append(f"<tr><td>{e['section']}</td><td>{html.escape(e['label'])}</td><td>{_fmt(e['thesis_tolerated'])}</td>"
-                 f"<td>{_fmt(e['thesis_first_failing'])}</td><td>{html.escape(e['thesis_frames'])}</td>"
-                 f"<td>{ours_tol}</td><td>{ours_fail}</td><td>{frames}</td><td>{agree}</td></tr>")
+        h.append(f"<tr><td>{e['section']}</td><td style=\"white-space:normal\">{html.escape(e['label'])}</td>"
+                 f"<td>{thesis}</td><td>{ours}</td><td>{frames}</td><td>{oks}</td><td>{agree}</td></tr>")
     h.append("</table>")
+    h.append(DISCUSSION)
     n_ag = sum(1 for e in table if e["agree"])
     n_run = sum(1 for e in table if e["agree"] is not None)
     h.append(f"<p>{n_ag} of {n_run} experiments agree with the thesis on both levels.</p>")
