@@ -65,7 +65,7 @@ def main(argv=None) -> None:
     except ImportError:
         bench_sweep = None
     if bench_sweep is not None:
-        out["sweep"] = bench_sweep()
+        out["sweep"] = bench_sweep(repeat=2)
     if args.json:
         print(json.dumps(out, indent=1))
         return
@@ -74,7 +74,14 @@ def main(argv=None) -> None:
     print(f"bare stepSimulation:                     {m['bare_step_us']:.1f} us/step")
     print(f"ratio: {m['ratio']:.2f} (target <= {m['target_ratio']})   [median of {m['repeats']} x {m['steps']} steps, 240 Hz]")
     if "sweep" in out:
-        print(json.dumps(out["sweep"], indent=1))
+        sw = out["sweep"]
+        print(f"sweep ({sw['episodes']} {sw['motion']} episodes of {sw['duration_s']} s, best of {sw['repeat']}):")
+        for n, r in sw["workers"].items():
+            print(f"  {n} worker(s): {r['episodes_per_min']:.1f} episodes/min, "
+                  f"{r['sim_s_per_wall_s_per_worker']:.2f} simulated s per wall s per worker")
+        print(f"  speedup 2 vs 1 workers: {sw['speedup']:.2f}x (target >= 1.7; "
+              f"projected at a full core per worker: {sw['speedup_at_full_cpu_share']:.2f}x; "
+              f"load average before {sw['load_avg_before']})")
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ RECORD_HZ = 30.0  # traces and survival frames at the clips' frame rate
 DEFAULT_FALL_HEIGHT_M = 0.55  # pelvis height below which the character has fallen (standing: 0.88 m)
 DEFAULT_WALK_DURATION_S = 20.0
 MAX_SPEED_MPS = 50.0
+MIN_FLIGHT_S = 0.05  # a hop counts when both feet are off the ground at least this long
 # Activation dynamics of episodes: "none" (activation = excitation, as MASS and the thesis). With
 # first-order dynamics (Thelen 2003, 10/40 ms) the stiff stable-PD walk layer falls within 0.1 s
 # (measured); options={"activation_dynamics": "first_order"} or {"fatigue": True} select them.
@@ -116,6 +117,23 @@ class Recorder:
         return ee, pelvis
 
 
+def reference_flights(reference, min_flight_s: float = 0.05) -> int:
+    """Number of flight phases (both feet off the ground for >= min_flight_s) in a clip's contacts."""
+    c = getattr(reference, "contacts", None)
+    if c is None or len(c) == 0:
+        return 0
+    air = ~np.asarray(c, dtype=bool).any(axis=1)
+    n, run = 0, 0
+    for a in air:
+        if a:
+            run += 1
+        else:
+            if run / reference.fps >= min_flight_s:
+                n += 1
+            run = 0
+    return n + int(run / reference.fps >= min_flight_s)
+
+
 def build_policy(config: EpisodeConfig, character):
     """(trajectory layer, coordinator, clip fps, loop, cycle_s, default duration) for the episode."""
     from .control.policy import load_policy
@@ -168,6 +186,10 @@ def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0,
     short_num, short_cnt = 0.0, 0
     fall_reason, fall_time = "", math.nan
     achieved_until = None
+    # hops must really leave the ground: count flights (no foot contact for >= MIN_FLIGHT_S)
+    ref_flights = reference_flights(layer.reference) if not policy.loop else 0
+    foot_links = recorder.foot_links
+    flights, air_steps = 0, 0
     state = sim.io.read()
     first = True
     step = 0
@@ -194,6 +216,14 @@ def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0,
             short_num += (float(np.linalg.norm(tau_des - tau)) / nd) ** 2
             short_cnt += 1
         state = sim.io.read()
+        if ref_flights:
+            on_ground = any(link in foot_links for link, _ in sim.contacts())
+            if on_ground:
+                if air_steps * dt >= MIN_FLIGHT_S:
+                    flights += 1
+                air_steps = 0
+            else:
+                air_steps += 1
         if (step + 1) % rec_every == 0:
             t1 = (step + 1) * dt
             reason = recorder.check_survival(state)
@@ -210,11 +240,16 @@ def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0,
                 phases.append(layer.phase(t1) if hasattr(layer, "phase") else policy.phase(t1))
                 acts.append(a.astype(np.float32))
     t_end = fall_time if fall_reason else n_steps * dt
+    if ref_flights and not fall_reason and achieved_until is None and flights < ref_flights:
+        achieved_until = t_end  # the motion was not performed: the hops never left the ground
+        no_flight = True
+    else:
+        no_flight = False
     survived_frames = int(math.floor(t_end * RECORD_HZ + 1e-6))
     survived = not fall_reason
     achieved = achieved_until is None and survived
     if achieved_until is not None and not fall_reason:
-        fall_reason = "tracking_lost"
+        fall_reason = "no_flight" if no_flight else "tracking_lost"
         fall_time = achieved_until
     ok_frames = survived_frames if achieved_until is None else int(math.floor(achieved_until * RECORD_HZ + 1e-6))
     success = bool(min(survived_frames, ok_frames) >= success_frames)
@@ -234,6 +269,8 @@ def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0,
         effort=effort, torque_shortfall=math.sqrt(short_num / short_cnt) if short_cnt else math.nan,
         wall_time_s=time.perf_counter() - wall0, sim_time_s=(step + 1) * dt,
     )
+    res.flights = flights  # hops that left the ground (clips with flight phases); not a table column
+    res.reference_flights = ref_flights
     if tr is not None:
         res.traces = tr
         res.group_activation = group_activation_from_traces(tr, groups_full)

@@ -91,8 +91,8 @@ def test_jumping_jack_reps_shoulders_hips_flight(jack):
         if b - a >= 4:
             acc = np.diff(com[a:b, 1], 2) * tr.fps ** 2
             assert np.allclose(acc, -9.81, atol=1.5)
-        # feet leave the ground
-        assert soles[(a + b) // 2, :, 1].min() > 0.005
+        # feet clearly leave the ground (legs tuck in flight)
+        assert soles[(a + b) // 2, :, 1].min() > 0.02
     # hips abduct 15-20 degrees with the feet apart
     hip = np.degrees(np.abs(quat_to_rotvec(tr.joint_q["right_hip"])[:, 0]))
     width = soles[:, 0, 2] - soles[:, 1, 2]

@@ -112,20 +112,23 @@ def _tilt_deg(quat) -> float:
     return float(np.degrees(np.arccos(np.clip(quat_to_mat(np.asarray(quat))[1, 1], -1.0, 1.0))))
 
 
-def test_jumping_jack_first_hop_leaves_ground_and_lands_upright(jack):
-    """First hop (feet together -> apart): both feet off >= 0.05 s, lands, stays upright, tracks."""
-    t_land_clip = [s[0] for s in jack.segments if s[2] == "absorb"][0]
+def test_jumping_jack_rep_hops_leave_ground_and_land_upright(jack):
+    """One repetition (feet together -> apart -> together): both hops leave the ground (both feet
+    off >= 0.05 s), the body lands upright with its COM over the feet and keeps tracking.
+    (The earlier clip, a push ending on straight legs and no tuck, fails this at t ~ 2-2.6 s.)"""
+    t_land = [s[0] for s in jack.segments if s[2] == "absorb"][1]  # second touch-down (feet together)
+    t_chk = t_land + 0.4
     layer = TrackingLayer(jack)
-    r = run_torque_only(layer, seed=0, hold_s=0.0, duration_s=t_land_clip + 0.45, frames_at=(t_land_clip + 0.4,))
+    r = run_torque_only(layer, seed=0, hold_s=0.0, duration_s=t_chk + 0.05, frames_at=(t_chk,))
     assert r["survived"] and r["achieved"], r["fall_reason"]
-    assert len(r["flights"]) >= 1 and r["flights"][0][2] >= 0.05, r["flights"]
-    state = r["frames"][t_land_clip + 0.4]
-    assert _tilt_deg(state.base_quat) < 10.0
-    # landed with the feet apart, under the body
+    hops = [f for f in r["flights"] if f[2] >= 0.05]
+    assert len(hops) == 2, r["flights"]
+    state = r["frames"][t_chk]
+    assert _tilt_deg(state.base_quat) < 8.0
     F = layer.kin.fk_state(state)
     ra, la = F.pos[layer.kin.body_index["right_ankle"]], F.pos[layer.kin.body_index["left_ankle"]]
-    assert ra[2] - la[2] > 0.45
-    assert abs(F.com_total[0] - 0.5 * (ra[0] + la[0]) - 0.045) < 0.06
+    assert ra[2] - la[2] < 0.25  # feet back together
+    assert abs(F.com_total[0] - 0.5 * (ra[0] + la[0]) - 0.045) < 0.04  # COM over the middle of the feet
 
 
 @pytest.mark.slow

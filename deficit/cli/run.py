@@ -80,6 +80,7 @@ def run(
         "pelvis_deviation_m": res.pelvis_deviation_m, "effort": res.effort, "torque_shortfall": res.torque_shortfall,
         "wall_time_s": res.wall_time_s, "sim_time_s": res.sim_time_s, "strength": st,
         "group_activation": res.group_activation,
+        "flights": getattr(res, "flights", 0), "reference_flights": getattr(res, "reference_flights", 0),
     }
     if json_out:
         print(json.dumps(d, indent=1, default=float))

@@ -194,6 +194,44 @@ def _mass_matrix_kernel(ax, org, com, R, anc, mass, inertia_diag):
     return M
 
 
+@njit(cache=True)
+def _momentum_kernel(ax, org, com, R, anc, mass, inertia_diag, v, c):
+    """Whole-body angular momentum about the point c (world) and every body's angular velocity."""
+    nb = com.shape[0]
+    nv = ax.shape[0]
+    L = np.zeros(3)
+    W = np.zeros((nb, 3))
+    for b in range(nb):
+        vb0, vb1, vb2 = v[0], v[1], v[2]
+        w0 = w1 = w2 = 0.0
+        for d in range(3, nv):
+            if anc[b, d]:
+                q = v[d]
+                a0, a1, a2 = ax[d, 0], ax[d, 1], ax[d, 2]
+                rx = com[b, 0] - org[d, 0]
+                ry = com[b, 1] - org[d, 1]
+                rz = com[b, 2] - org[d, 2]
+                vb0 += (a1 * rz - a2 * ry) * q
+                vb1 += (a2 * rx - a0 * rz) * q
+                vb2 += (a0 * ry - a1 * rx) * q
+                w0 += a0 * q
+                w1 += a1 * q
+                w2 += a2 * q
+        W[b, 0], W[b, 1], W[b, 2] = w0, w1, w2
+        m = mass[b]
+        px, py, pz = com[b, 0] - c[0], com[b, 1] - c[1], com[b, 2] - c[2]
+        L[0] += m * (py * vb2 - pz * vb1)
+        L[1] += m * (pz * vb0 - px * vb2)
+        L[2] += m * (px * vb1 - py * vb0)
+        # I_world w = R diag(I) R^T w
+        l0 = (R[b, 0, 0] * w0 + R[b, 1, 0] * w1 + R[b, 2, 0] * w2) * inertia_diag[b, 0]
+        l1 = (R[b, 0, 1] * w0 + R[b, 1, 1] * w1 + R[b, 2, 1] * w2) * inertia_diag[b, 1]
+        l2 = (R[b, 0, 2] * w0 + R[b, 1, 2] * w1 + R[b, 2, 2] * w2) * inertia_diag[b, 2]
+        for i in range(3):
+            L[i] += R[b, i, 0] * l0 + R[b, i, 1] * l1 + R[b, i, 2] * l2
+    return L, W
+
+
 class Kinematics:
     """Tree kinematics of the humanoid from its spec (no PyBullet calls).
 
@@ -382,13 +420,22 @@ class Frames:
             self._Jc = J.T
         return self._Jc
 
+    def momentum(self, v: np.ndarray, about: np.ndarray | None = None):
+        """(L (3,), W (nb, 3)): whole-body angular momentum about `about` (default the COM) and
+        every body's world angular velocity (compiled)."""
+        k = self.kin
+        c = self.com_total if about is None else np.asarray(about, float)
+        key = (id(v), tuple(c))
+        if getattr(self, "_mom_key", None) != key:
+            ax, org = self.dof_axes()
+            self._mom = _momentum_kernel(ax, org, self.com, self.R, k.anc, k.mass, k._inertia_diag,
+                                         np.asarray(v, float), c)
+            self._mom_key = key
+        return self._mom
+
     def body_angular_velocities(self, v: np.ndarray) -> np.ndarray:
         """(nb, 3) world angular velocity of every body (cheaper than the Jacobians)."""
-        k = self.kin
-        ax, _ = self.dof_axes()
-        contrib = ax * v[:, None]
-        contrib[:3] = 0.0
-        return k.anc.astype(float) @ contrib
+        return self.momentum(v)[1]
 
     def mass_matrix(self) -> np.ndarray:
         """(nv, nv) joint-space mass matrix for the v ordering of this module."""

@@ -485,13 +485,7 @@ class TrackingLayer:
 
     def _centroidal_am(self, F, v, c) -> np.ndarray:
         """Whole-body angular momentum about the COM (world), N·m·s."""
-        kin = self.kin
-        Jv, Jw = F.body_jacobians()
-        vb = Jv @ v
-        wb = Jw @ v
-        wl = np.einsum("bji,bj->bi", F.R, wb) * self._inertia_diag
-        Iw = np.einsum("bij,bj->bi", F.R, wl)
-        return (kin.mass[:, None] * cross3(F.com - c, vb)).sum(0) + Iw.sum(0)
+        return F.momentum(v, c)[0]
 
     def _clamp_ankle(self, F, side, t_local, Fi, sole, dcop=None) -> np.ndarray:
         b = self.foot_body[side]
