@@ -78,6 +78,29 @@ def _segments(A, seg_from, seg_to, seg_muscle, n_muscle):
 
 
 @njit(cache=True)
+def _project_joint(G_or_tau, col, j, sm0, sm1, sm2, sf0, sf1, sf2, link_pos, R, joint_link, joint_dof,
+                   joint_sph, rev_axis):
+    """Write joint j's generalized force from the summed moment (about the origin) and force of its
+    subtree: torque about the joint centre, in child-frame components (ball) or along the axis (hinge).
+    col < 0: G_or_tau is a vector; else column `col` of a matrix."""
+    c = link_pos[joint_link[j]]
+    t0 = sm0 - (c[1] * sf2 - c[2] * sf1)
+    t1 = sm1 - (c[2] * sf0 - c[0] * sf2)
+    t2 = sm2 - (c[0] * sf1 - c[1] * sf0)
+    Rc = R[joint_link[j]]
+    l0 = Rc[0, 0] * t0 + Rc[1, 0] * t1 + Rc[2, 0] * t2
+    l1 = Rc[0, 1] * t0 + Rc[1, 1] * t1 + Rc[2, 1] * t2
+    l2 = Rc[0, 2] * t0 + Rc[1, 2] * t1 + Rc[2, 2] * t2
+    k = joint_dof[j]
+    if joint_sph[j]:
+        G_or_tau[k, col] = l0
+        G_or_tau[k + 1, col] = l1
+        G_or_tau[k + 2, col] = l2
+    else:
+        G_or_tau[k, col] = rev_axis[j, 0] * l0 + rev_axis[j, 1] * l1 + rev_axis[j, 2] * l2
+
+
+@njit(cache=True)
 def _joint_torques(q, link_pos, R, seg_force, u, seg_from, seg_to, pt_anchor, pt_w, pt_link,
                    n_anchor, n_link, joint_link, joint_dof, joint_sph, rev_axis, sub, ndof):
     """Generalized joint torques of segment tensions seg_force (S,) along unit directions u."""
@@ -100,7 +123,7 @@ def _joint_torques(q, link_pos, R, seg_force, u, seg_from, seg_to, pt_anchor, pt
         mo[b, 0] += q[p, 1] * fz - q[p, 2] * fy
         mo[b, 1] += q[p, 2] * fx - q[p, 0] * fz
         mo[b, 2] += q[p, 0] * fy - q[p, 1] * fx
-    tau = np.zeros(ndof)
+    tau = np.zeros((ndof, 1))
     for j in range(joint_link.shape[0]):
         sm0 = sm1 = sm2 = 0.0
         sf0 = sf1 = sf2 = 0.0
@@ -112,22 +135,8 @@ def _joint_torques(q, link_pos, R, seg_force, u, seg_from, seg_to, pt_anchor, pt
                 sf0 += fb[b, 0]
                 sf1 += fb[b, 1]
                 sf2 += fb[b, 2]
-        c = link_pos[joint_link[j]]
-        t0 = sm0 - (c[1] * sf2 - c[2] * sf1)
-        t1 = sm1 - (c[2] * sf0 - c[0] * sf2)
-        t2 = sm2 - (c[0] * sf1 - c[1] * sf0)
-        Rc = R[joint_link[j]]
-        l0 = Rc[0, 0] * t0 + Rc[1, 0] * t1 + Rc[2, 0] * t2
-        l1 = Rc[0, 1] * t0 + Rc[1, 1] * t1 + Rc[2, 1] * t2
-        l2 = Rc[0, 2] * t0 + Rc[1, 2] * t1 + Rc[2, 2] * t2
-        k = joint_dof[j]
-        if joint_sph[j]:
-            tau[k] = l0
-            tau[k + 1] = l1
-            tau[k + 2] = l2
-        else:
-            tau[k] = rev_axis[j, 0] * l0 + rev_axis[j, 1] * l1 + rev_axis[j, 2] * l2
-    return tau
+        _project_joint(tau, 0, j, sm0, sm1, sm2, sf0, sf1, sf2, link_pos, R, joint_link, joint_dof, joint_sph, rev_axis)
+    return tau[:, 0]
 
 
 @njit(cache=True)
@@ -229,21 +238,8 @@ def moment_arms(link_pos, link_quat, pt_link, pt_local, pt_anchor, pt_w, n_ancho
                     sf2 += fb[b, 2]
             if sm0 == 0.0 and sm1 == 0.0 and sm2 == 0.0 and sf0 == 0.0 and sf1 == 0.0 and sf2 == 0.0:
                 continue
-            c = link_pos[joint_link[j]]
-            t0 = sm0 - (c[1] * sf2 - c[2] * sf1)
-            t1 = sm1 - (c[2] * sf0 - c[0] * sf2)
-            t2 = sm2 - (c[0] * sf1 - c[1] * sf0)
-            Rc = R[joint_link[j]]
-            l0 = Rc[0, 0] * t0 + Rc[1, 0] * t1 + Rc[2, 0] * t2
-            l1 = Rc[0, 1] * t0 + Rc[1, 1] * t1 + Rc[2, 1] * t2
-            l2 = Rc[0, 2] * t0 + Rc[1, 2] * t1 + Rc[2, 2] * t2
-            k = joint_dof[j]
-            if joint_sph[j]:
-                G[k, m] = l0
-                G[k + 1, m] = l1
-                G[k + 2, m] = l2
-            else:
-                G[k, m] = rev_axis[j, 0] * l0 + rev_axis[j, 1] * l1 + rev_axis[j, 2] * l2
+            _project_joint(G, m, j, sm0, sm1, sm2, sf0, sf1, sf2, link_pos, R, joint_link, joint_dof, joint_sph,
+                           rev_axis)
     return G, length
 
 

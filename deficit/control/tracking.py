@@ -188,6 +188,7 @@ class TrackingLayer:
         drift_vmax: float = 0.05,
         place_abs: float = 0.5,
         place_abs_max: float = 0.03,
+        corner_contact: bool = True,
     ):
         self.reference = reference
         self.name = f"tracking:{reference.name}"
@@ -198,7 +199,7 @@ class TrackingLayer:
             foot_placement=foot_placement, cop_margin=cop_margin, contact_height_m=contact_height_m,
             late_takeoff_s=late_takeoff_s, placement_kv=placement_kv, placement_gain=placement_gain,
             am_gain=am_gain, early_takeoff=early_takeoff, drift_gain=drift_gain, drift_vmax=drift_vmax,
-            place_abs=place_abs, place_abs_max=place_abs_max,
+            place_abs=place_abs, place_abs_max=place_abs_max, corner_contact=corner_contact,
         )
         if am_gain is None:  # angular-momentum damping through the centre of pressure: jumps only
             c = reference.contacts
@@ -322,6 +323,13 @@ class TrackingLayer:
         c_ref = ref.contacts[i]
         soles_y = {sd: (F.pos[self.foot_body[sd]] + F.R[self.foot_body[sd]] @ SOLE_POINT)[1] for sd in ("right", "left")}
         down = {sd: soles_y[sd] < pr["contact_height_m"] for sd in soles_y}
+        if pr["corner_contact"]:
+            # a supporting foot is down when any sole corner is near the ground (a tilted foot on
+            # its heel or toe still carries load; the sole centre alone would call it airborne)
+            low = self._sole_low(F)
+            touch = {sd: down[sd] or low[sd] < pr["contact_height_m"] for sd in soles_y}
+        else:
+            touch = down
         ref_stance = [sd for sd, c in zip(("right", "left"), c_ref) if c]
         early = False
         nf = ref.next_flight[i]
@@ -334,7 +342,7 @@ class TrackingLayer:
             stance = []
             self._last_stance_t = -1e9
         elif ref_stance:
-            stance = [sd for sd in ref_stance if down[sd]]
+            stance = [sd for sd in ref_stance if touch[sd]]
             self._push_acc = ref.root_acc[i][1]
             self._last_stance_t = t_s
         else:
@@ -380,6 +388,17 @@ class TrackingLayer:
         return tau
 
     # ------------------------------------------------------------------------------------------
+    _CORNERS = np.array([[sx * SOLE_HALF[0], 0.0, sz * SOLE_HALF[1]] for sx in (-1, 1) for sz in (-1, 1)])
+
+    def _sole_low(self, F) -> dict:
+        """Height of each foot's lowest sole corner."""
+        out = {}
+        for sd in ("right", "left"):
+            b = self.foot_body[sd]
+            pts = F.pos[b] + (SOLE_POINT + self._CORNERS) @ F.R[b].T
+            out[sd] = float(pts[:, 1].min())
+        return out
+
     def _gravity_comp(self, F, exclude_dofs) -> np.ndarray:
         kin = self.kin
         ax, org = F.dof_axes()

@@ -155,13 +155,18 @@ def humanoid_spec() -> HumanoidSpec:
             elif (e := g.find("box")) is not None:
                 shape, size = "box", tuple(_vec(e.get("size")) * s)
         bodies[name] = BodySpec(name, index_of[name], mass, com, shape, size, sorg)
-    dof_names = []
+    return HumanoidSpec(bodies=bodies, joints=joints, dof_names=dof_names_of(joints))
+
+
+def dof_names_of(joints: list[JointSpec]) -> list[str]:
+    """Generalized-coordinate names: NAME.x/.y/.z (child-frame axes) for ball joints, NAME for hinges."""
+    out: list[str] = []
     for j in joints:
         if j.kind == "spherical":
-            dof_names += [f"{j.name}.x", f"{j.name}.y", f"{j.name}.z"]
+            out += [f"{j.name}.x", f"{j.name}.y", f"{j.name}.z"]
         elif j.kind == "revolute":
-            dof_names.append(j.name)
-    return HumanoidSpec(bodies=bodies, joints=joints, dof_names=dof_names)
+            out.append(j.name)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------

@@ -56,7 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .humanoid import LINK_FRICTION, BodySpec, HumanoidSpec, JointSpec, disable_motors
+from .humanoid import LINK_FRICTION, BodySpec, HumanoidSpec, JointSpec, disable_motors, dof_names_of
 from .muscleset import MuscleDef, MuscleSetFile
 
 LBS_RADIUS_M = 0.08  # MASS: intermediate waypoints closer than this to a joint origin are blended
@@ -125,19 +125,7 @@ COMPOSITE_GROUPS = {
 
 # primary axes of the thesis groups in deficit's frame: the same DoF names and signs as the humanoid's
 # (deficit/model/report.py), because the import rotates the model and flips the knee axis to +Z
-PRIMARY_AXES = {
-    "gluteus_maximus": ("right_hip.z", -1, "hip extension"),
-    "gluteus_medius": ("right_hip.x", -1, "hip abduction"),
-    "iliopsoas": ("right_hip.z", +1, "hip flexion"),
-    "hamstrings": ("right_knee", -1, "knee flexion"),
-    "quadriceps": ("right_knee", +1, "knee extension"),
-    "vasti": ("right_knee", +1, "knee extension"),
-    "tibialis_anterior": ("right_ankle.z", +1, "dorsiflexion"),
-    "gastrocnemius": ("right_ankle.z", -1, "plantarflexion"),
-    "soleus": ("right_ankle.z", -1, "plantarflexion"),
-    "plantar_flexors": ("right_ankle.z", -1, "plantarflexion"),
-    "shoulder_abductors": ("right_shoulder.x", -1, "shoulder abduction"),
-}
+from .report import PRIMARY_AXES  # noqa: E402  (same DoF names and signs as the humanoid)
 
 
 class MassFormatError(ValueError):
@@ -558,13 +546,7 @@ def build_mass_model(arg: str) -> MassModel:
         if shape == "capsule":
             size = (size[1], size[0])  # BodySpec: (length, r)
         bodies[n.name] = BodySpec(n.name, idx[n.name], n.mass_kg, c, shape, size, c)
-    dof_names = []
-    for j in joints:
-        if j.kind == "spherical":
-            dof_names += [f"{j.name}.x", f"{j.name}.y", f"{j.name}.z"]
-        elif j.kind == "revolute":
-            dof_names.append(j.name)
-    spec = HumanoidSpec(bodies=bodies, joints=joints, dof_names=dof_names)
+    spec = HumanoidSpec(bodies=bodies, joints=joints, dof_names=dof_names_of(joints))
 
     # ---- muscles
     mfile = MuscleSetFile(path=mus_path, data={"format": "MASS muscle XML", "skeleton": str(skel_path),
