@@ -11,7 +11,9 @@ from scipy.spatial.transform import Rotation
 
 from deficit.motion.bvh import BVHError, Bvh, BvhJoint, parse_bvh, read_bvh, write_bvh
 
-MASS_MOTION = "/work/shared/reference/mass/motion"
+MASS_MOTION = next((str(p) for p in (
+    __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "reference" / "mass" / "motion",
+    __import__("pathlib").Path("/work/shared/reference/mass/motion")) if p.is_dir()), "/nonexistent")  # skip if absent
 
 SMALL = """HIERARCHY
 ROOT Hips

@@ -14,7 +14,9 @@ from deficit.motion.retarget import (
     FEET, humanoid_fk, kinematic_quality, retarget, sole_points,
 )
 
-MASS_MOTION = "/work/shared/reference/mass/motion"
+MASS_MOTION = next((str(p) for p in (
+    __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "reference" / "mass" / "motion",
+    __import__("pathlib").Path("/work/shared/reference/mass/motion")) if p.is_dir()), "/nonexistent")  # skip if absent
 ZYX = ("Zrotation", "Yrotation", "Xrotation")
 
 
