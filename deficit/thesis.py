@@ -75,6 +75,11 @@ succeed, so a single early failure sets the tolerated level.</li>
 (README): the healthy character has reserve that the thesis model (Lee 2019 forces on 61.4 kg) may not have.
 Balance on one leg needs far less than the muscles can give, so no weakness down to 20% ends it: the remaining
 synergists (gluteus minimus, TFL, hip rotators, other plantar flexors) take over.</li>
+<li><b>Who compensates.</b> Static optimization minimizes the sum of squared activations, so a muscle at 20% of its
+force (which yields a fifth of the torque per unit activation) is often activated <i>less</i> and its synergists much
+more (balance, right gluteus medius at 20%: gluteus minimus anterior 0.07 -> 0.65, TFL 0.12 -> 0.5); at moderate
+weakness (walk, gluteus medius 60%) its own activation rises too (0.159 -> 0.192), as the thesis and van der Krogt
+et al. report. A trained policy may distribute the load differently.</li>
 </ul>"""
 
 

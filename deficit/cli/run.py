@@ -130,7 +130,8 @@ def train(
     out: str = typer.Option(None, "--out", "-o", help="Checkpoint to write (default: policies/<motion>.pt)."),
     seconds: float = typer.Option(8.0, "--seconds", help="Seconds of rollouts per seed for the training states."),
     seeds: int = typer.Option(2, "--seeds"),
-    epochs: int = typer.Option(40, "--epochs"),
+    epochs: int = typer.Option(300, "--epochs"),
+    batch: int = typer.Option(64, "--batch"),
     seed: int = typer.Option(0, "--seed"),
     json_out: bool = typer.Option(False, "--json"),
 ):
@@ -156,12 +157,13 @@ def train(
         t1 = prog.add_task("rollouts", total=int(seconds * seeds) + 1)
         data = collect_states(pol.layer, ch, seconds, list(range(seeds)), progress=lambda: prog.advance(t1))
         t2 = prog.add_task("training", total=epochs)
-        net, info = train_network(ch, data, epochs=epochs, seed=seed, progress=lambda e, l: prog.advance(t2))
+        net, info = train_network(ch, data, epochs=epochs, batch=batch, seed=seed,
+                                  progress=lambda e, l: prog.advance(t2))
     err_net = realization_error(net, ch, data)
-    pol.coordinator = net
     info["realization_error_network"] = err_net
     dest = Path(out or f"policies/{mid}.pt")
-    save_policy(dest, pol, ch, training=info)
+    # static optimization stays the default coordinator; the trained network is the alternate
+    save_policy(dest, pol, ch, training=info, alternates={"network": net})
     d = {"checkpoint": str(dest), "motion": mid, "samples": info["samples"], "train_time_s": info["train_time_s"],
          "final_loss": info["loss_history"][-1], "realization_error_network": err_net}
     if json_out:
