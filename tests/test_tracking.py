@@ -107,6 +107,38 @@ def test_reference_pose_and_reset(world, balance):
     assert tau.shape == (28,) and np.all(np.isfinite(tau))
 
 
+def test_tilted_supporting_foot_still_counts_as_stance(world, balance):
+    """A supporting foot rocked onto its heel (sole centre > contact height, heel corner on the
+    ground) stays in stance: treating it as airborne switched the balance off on the ground
+    (through the muscles this made jumping-jack seeds 3 and 7 fall late in the clip)."""
+    from deficit.control.kinematics import quat_mul, rotvec_to_quat
+    from deficit.control.tracking import SOLE_POINT
+
+    p, body, spec, io = world
+    names = [j.name for j in spec.actuated_joints]
+    shares = {}
+    for corner in (True, False):
+        layer = TrackingLayer(balance, corner_contact=corner)
+        layer.reset(p, body, io, np.random.default_rng(0))
+        ref = layer._ensure_ref()
+        q = ref.joint_list(0)
+        k = names.index("right_ankle")
+        q[k] = quat_mul(q[k], rotvec_to_quat(np.array([0.0, 0.0, 0.45])))  # toe up, on the heel
+        root = ref.root_pos[0].copy()
+        F = layer.kin.fk(root, ref.root_quat[0], q)
+        root[1] -= min(layer._sole_low(F).values()) - 0.003
+        io.reset(root, ref.root_quat[0], q)
+        s = io.read()
+        F = layer.kin.fk_state(s)
+        b = layer.foot_body["right"]
+        assert (F.pos[b] + F.R[b] @ SOLE_POINT)[1] > 0.02  # the sole centre is off the ground
+        assert layer._sole_low(F)["right"] < 0.01
+        layer.desired_torques(p, body, io, s, 0.0)
+        shares[corner] = set(layer.last.get("shares", {}))
+    assert shares[True] == {"right", "left"}
+    assert shares[False] == {"left"}
+
+
 def _tilt_deg(quat) -> float:
     """Angle between the pelvis's up axis and the world's up (Y)."""
     return float(np.degrees(np.arccos(np.clip(quat_to_mat(np.asarray(quat))[1, 1], -1.0, 1.0))))
