@@ -65,7 +65,9 @@ def main(argv=None) -> None:
     except ImportError:
         bench_sweep = None
     if bench_sweep is not None:
-        out["sweep"] = bench_sweep(repeat=2)
+        # 16 balance episodes of 8 s (best of 2): long enough that worker start-up (imports, kernels, policy) does
+        # not dominate, short enough for a benchmark (about 3 minutes)
+        out["sweep"] = bench_sweep(motion="balance", episodes=16, duration_s=8.0, repeat=2)
     if args.json:
         print(json.dumps(out, indent=1))
         return
