@@ -35,3 +35,20 @@ def test_not_a_checkpoint(tmp_path):
         read_checkpoint(bad)
     with pytest.raises(FileNotFoundError):
         read_checkpoint(tmp_path / "missing.pt")
+
+
+@pytest.mark.parametrize("motion", ["walk", "balance", "jumping_jack"])
+def test_shipped_policies_match_the_character_and_clips(character, motion):
+    """The packaged checkpoints are the defaults; editing the muscle file or a clip without rebuilding
+    them (python -m deficit.control.build_policies) makes this fail."""
+    from deficit.control.policy import builtin_policy_path
+
+    path = builtin_policy_path(motion)
+    assert path.exists(), path
+    pol = load_policy(None, motion, character)
+    assert pol.meta.get("checkpoint") == str(path)
+    assert pol.coordinator.kind == "static_optimization"
+    ck = read_checkpoint(path)
+    assert "network" in ck["alternates"] and ck["training"]["realization_error_network"] < 0.2
+    net = load_policy(None, motion, character, {"coordinator": "network"}).coordinator
+    assert net.kind == "network" and net.weights is not None
