@@ -117,21 +117,22 @@ class Recorder:
         return ee, pelvis
 
 
-def reference_flights(reference, min_flight_s: float = 0.05) -> int:
-    """Number of flight phases (both feet off the ground for >= min_flight_s) in a clip's contacts."""
+def reference_flights(reference, min_flight_s: float = 0.05, until_s: float | None = None) -> int:
+    """Number of flight phases (both feet off the ground for >= min_flight_s) in a clip's contacts
+    that end by `until_s` (the whole clip if None)."""
     c = getattr(reference, "contacts", None)
     if c is None or len(c) == 0:
         return 0
     air = ~np.asarray(c, dtype=bool).any(axis=1)
     n, run = 0, 0
-    for a in air:
+    for i, a in enumerate(air):
         if a:
             run += 1
-        else:
-            if run / reference.fps >= min_flight_s:
-                n += 1
-            run = 0
-    return n + int(run / reference.fps >= min_flight_s)
+            continue
+        if run / reference.fps >= min_flight_s and (until_s is None or i / reference.fps <= until_s):
+            n += 1
+        run = 0
+    return n
 
 
 def build_policy(config: EpisodeConfig, character):
@@ -240,6 +241,8 @@ def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0,
                 phases.append(layer.phase(t1) if hasattr(layer, "phase") else policy.phase(t1))
                 acts.append(a.astype(np.float32))
     t_end = fall_time if fall_reason else n_steps * dt
+    if ref_flights:  # only the hops the clip makes within the simulated time
+        ref_flights = reference_flights(layer.reference, MIN_FLIGHT_S, t_end)
     if ref_flights and not fall_reason and achieved_until is None and flights < ref_flights:
         achieved_until = t_end  # the motion was not performed: the hops never left the ground
         no_flight = True
@@ -252,6 +255,8 @@ def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0,
         fall_reason = "no_flight" if no_flight else "tracking_lost"
         fall_time = achieved_until
     ok_frames = survived_frames if achieved_until is None else int(math.floor(achieved_until * RECORD_HZ + 1e-6))
+    if no_flight:
+        ok_frames = 0  # the hops never left the ground: the motion was not performed at any frame count
     success = bool(min(survived_frames, ok_frames) >= success_frames)
     tr = None
     if want_traces:

@@ -71,3 +71,18 @@ def test_survived_frames_equal_clip_frames_for_any_duration():
     """A duration that is not a whole number of frames (0.53 s = 15.9 frames) still counts as success."""
     r = run_episode(EpisodeConfig(motion="balance", seed=0, duration_s=0.53), traces=False)
     assert r.survived and r.survived_frames == r.clip_frames == 15 and r.success
+
+
+def test_jumping_jack_without_flight_is_not_success(character, monkeypatch):
+    """If the hops stay on the ground the episode is not a success, even if nobody fell."""
+    import deficit.sim as S
+
+    r = run_episode(EpisodeConfig(motion="jumping_jack", seed=0, duration_s=2.0), traces=False)
+    assert r.success and r.flights >= r.reference_flights > 0  # the first hops leave the ground
+    # require 0.2 s flights (the clip's are 0.10-0.16 s): the same hops now do not count
+    monkeypatch.setattr(S, "MIN_FLIGHT_S", 0.2)
+    monkeypatch.setattr(S, "reference_flights", lambda ref, m=0.05, until_s=None: 2)
+    r = run_episode(EpisodeConfig(motion="jumping_jack", seed=0, duration_s=2.0), traces=False)
+    assert r.reference_flights > 0
+    assert r.fall_reason in ("no_flight", "tracking_lost") or not r.survived
+    assert not r.success and not r.achieved
