@@ -78,6 +78,22 @@ def _segments(A, seg_from, seg_to, seg_muscle, n_muscle):
 
 
 @njit(cache=True)
+def _subtree_sums(mo, fb, sub, j):
+    """Summed moment (about the origin) and force of the links in joint j's subtree."""
+    sm0 = sm1 = sm2 = 0.0
+    sf0 = sf1 = sf2 = 0.0
+    for b in range(mo.shape[0]):
+        if sub[j, b]:
+            sm0 += mo[b, 0]
+            sm1 += mo[b, 1]
+            sm2 += mo[b, 2]
+            sf0 += fb[b, 0]
+            sf1 += fb[b, 1]
+            sf2 += fb[b, 2]
+    return sm0, sm1, sm2, sf0, sf1, sf2
+
+
+@njit(cache=True)
 def _project_joint(G_or_tau, col, j, sm0, sm1, sm2, sf0, sf1, sf2, link_pos, R, joint_link, joint_dof,
                    joint_sph, rev_axis):
     """Write joint j's generalized force from the summed moment (about the origin) and force of its
@@ -125,16 +141,7 @@ def _joint_torques(q, link_pos, R, seg_force, u, seg_from, seg_to, pt_anchor, pt
         mo[b, 2] += q[p, 0] * fy - q[p, 1] * fx
     tau = np.zeros((ndof, 1))
     for j in range(joint_link.shape[0]):
-        sm0 = sm1 = sm2 = 0.0
-        sf0 = sf1 = sf2 = 0.0
-        for b in range(n_link):
-            if sub[j, b]:
-                sm0 += mo[b, 0]
-                sm1 += mo[b, 1]
-                sm2 += mo[b, 2]
-                sf0 += fb[b, 0]
-                sf1 += fb[b, 1]
-                sf2 += fb[b, 2]
+        sm0, sm1, sm2, sf0, sf1, sf2 = _subtree_sums(mo, fb, sub, j)
         _project_joint(tau, 0, j, sm0, sm1, sm2, sf0, sf1, sf2, link_pos, R, joint_link, joint_dof, joint_sph, rev_axis)
     return tau[:, 0]
 
@@ -226,16 +233,7 @@ def moment_arms(link_pos, link_quat, pt_link, pt_local, pt_anchor, pt_w, n_ancho
             mo[b, 1] += q[p, 2] * fx - q[p, 0] * fz
             mo[b, 2] += q[p, 0] * fy - q[p, 1] * fx
         for j in range(joint_link.shape[0]):
-            sm0 = sm1 = sm2 = 0.0
-            sf0 = sf1 = sf2 = 0.0
-            for b in range(n_link):
-                if sub[j, b]:
-                    sm0 += mo[b, 0]
-                    sm1 += mo[b, 1]
-                    sm2 += mo[b, 2]
-                    sf0 += fb[b, 0]
-                    sf1 += fb[b, 1]
-                    sf2 += fb[b, 2]
+            sm0, sm1, sm2, sf0, sf1, sf2 = _subtree_sums(mo, fb, sub, j)
             if sm0 == 0.0 and sm1 == 0.0 and sm2 == 0.0 and sf0 == 0.0 and sf1 == 0.0 and sf2 == 0.0:
                 continue
             _project_joint(G, m, j, sm0, sm1, sm2, sf0, sf1, sf2, link_pos, R, joint_link, joint_dof, joint_sph,

@@ -89,6 +89,22 @@ class MuscleSim:
         self.last_state = st
         return tau
 
+    def step_with_moment_arms(self, excitation: np.ndarray, G: np.ndarray, state) -> np.ndarray:
+        """`step` for a caller that already evaluated the muscles at the current state (moment arms
+        G (ndof, M) and `muscles.muscle_state` of the current lengths, as a coordinator needs them):
+        the torques are G f, without evaluating the muscle paths a second time."""
+        a = self.activation.step(excitation, self.timestep_s)
+        f = a * state.active_capacity_n + state.passive_n
+        state.force_n = f
+        tau = G @ f
+        self.muscles._prev_lbar = state.lbar  # the l̄ history, as `MuscleLayer.step_fast` keeps it
+        self.io.apply_torques(tau)
+        self.p.stepSimulation()
+        self.time_s += self.timestep_s
+        self.last_torque = tau
+        self.last_state = state
+        return tau
+
     def pelvis_height_m(self) -> float:
         return float(self.p.getBasePositionAndOrientation(self.body)[0][1])
 

@@ -188,7 +188,7 @@ def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0,
     fall_reason, fall_time = "", math.nan
     achieved_until = None
     # hops must really leave the ground: count flights (no foot contact for >= MIN_FLIGHT_S)
-    ref_flights = reference_flights(layer.reference) if not policy.loop else 0
+    count_flights = not policy.loop and reference_flights(layer.reference) > 0
     foot_links = recorder.foot_links
     flights, air_steps = 0, 0
     state = sim.io.read()
@@ -209,7 +209,10 @@ def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0,
             out = coordinator.solve(tau_des, G, ms.active_capacity_n, ms.passive_n, lo, hi)
             a_target = out.activation
         u = sim.activation.excitation_for(a_target, dt)
-        tau = sim.step(u, frames)
+        if step % coord_every == 0:  # muscles already evaluated at this state for the coordinator
+            tau = sim.step_with_moment_arms(u, G, ms)
+        else:
+            tau = sim.step(u, frames)
         a = sim.activation.a
         effort += float(a @ a) * dt
         nd = float(np.linalg.norm(tau_des))
@@ -217,7 +220,7 @@ def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0,
             short_num += (float(np.linalg.norm(tau_des - tau)) / nd) ** 2
             short_cnt += 1
         state = sim.io.read()
-        if ref_flights:
+        if count_flights:
             on_ground = any(link in foot_links for link, _ in sim.contacts())
             if on_ground:
                 if air_steps * dt >= MIN_FLIGHT_S:
@@ -241,8 +244,8 @@ def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0,
                 phases.append(layer.phase(t1) if hasattr(layer, "phase") else policy.phase(t1))
                 acts.append(a.astype(np.float32))
     t_end = fall_time if fall_reason else n_steps * dt
-    if ref_flights:  # only the hops the clip makes within the simulated time
-        ref_flights = reference_flights(layer.reference, MIN_FLIGHT_S, t_end)
+    # only the hops the clip makes within the simulated time
+    ref_flights = reference_flights(layer.reference, MIN_FLIGHT_S, t_end) if count_flights else 0
     if ref_flights and not fall_reason and achieved_until is None and flights < ref_flights:
         achieved_until = t_end  # the motion was not performed: the hops never left the ground
         no_flight = True

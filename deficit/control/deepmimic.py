@@ -19,6 +19,9 @@ from itertools import chain
 import numpy as np
 
 from ..model.humanoid import humanoid_spec
+from ..model.kinematics import axis_angle_to_quat, quat_to_rotvec, rotvec_to_quat  # noqa: F401
+from ..model.kinematics import quat_conj as qconj  # noqa: F401
+from ..model.kinematics import quat_mul as qmul  # noqa: F401
 from ..motion.deepmimic import deepmimic_motion_path, load_deepmimic_motion
 from ..motion.trajectory import ReferenceTrajectory
 from .tfckpt import TensorBundle
@@ -58,48 +61,6 @@ def default_checkpoint_path(name: str = "humanoid3d_walk_COMenabled") -> str:
 
 # ----------------------------------------------------------------------------------------------
 # quaternion helpers (x, y, z, w), vectorized over leading axes
-
-
-def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ax, ay, az, aw = np.moveaxis(a, -1, 0)
-    bx, by, bz, bw = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by + ay * bw + az * bx - ax * bz,
-            aw * bz + az * bw + ax * by - ay * bx,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ],
-        axis=-1,
-    )
-
-
-def qconj(q: np.ndarray) -> np.ndarray:
-    return q * np.array([-1.0, -1.0, -1.0, 1.0])
-
-
-def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
-    """Rotation vector (axis * angle) of unit quaternions, shortest path (angle <= pi)."""
-    q = np.where(q[..., 3:4] < 0, -q, q)
-    v = q[..., :3]
-    s = np.linalg.norm(v, axis=-1, keepdims=True)
-    ang = 2.0 * np.arctan2(s, q[..., 3:4])
-    scale = np.where(s > 1e-12, ang / np.maximum(s, 1e-12), 2.0)
-    return v * scale
-
-
-def axis_angle_to_quat(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """axis (..., 3) (normalized here; zero axis -> identity), angle (...)"""
-    n = np.linalg.norm(axis, axis=-1, keepdims=True)
-    u = np.where(n > 1e-9, axis / np.maximum(n, 1e-9), 0.0)
-    h = 0.5 * np.asarray(angle)[..., None]
-    q = np.concatenate([u * np.sin(h), np.cos(h)], axis=-1)
-    return np.where(n > 1e-9, q, np.array([0.0, 0.0, 0.0, 1.0]))
-
-
-def rotvec_to_quat(v: np.ndarray) -> np.ndarray:
-    ang = np.linalg.norm(v, axis=-1)
-    return axis_angle_to_quat(v, ang)
 
 
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -16,6 +16,7 @@ import numpy as np
 from numba import njit
 
 from deficit.model.humanoid import HumanoidSpec, humanoid_spec
+from deficit.model.kinematics import quat_conj, quat_mul, quat_to_rotvec, rotvec_to_quat  # noqa: F401 (re-exported)
 
 GRAVITY = 9.81
 
@@ -38,46 +39,6 @@ def quat_to_mat(q: np.ndarray) -> np.ndarray:
     out[..., 2, 1] = 2 * (y * z + x * w)
     out[..., 2, 2] = 1 - 2 * (x * x + y * y)
     return out
-
-
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    a = np.asarray(a, dtype=float)
-    b = np.asarray(b, dtype=float)
-    ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return np.stack(
-        [
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ],
-        axis=-1,
-    )
-
-
-def quat_conj(q: np.ndarray) -> np.ndarray:
-    q = np.asarray(q, dtype=float)
-    return np.concatenate([-q[..., :3], q[..., 3:]], axis=-1)
-
-
-def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
-    """Rotation vector (axis * angle, angle in [0, pi]) of unit quaternions."""
-    q = np.asarray(q, dtype=float)
-    q = np.where(q[..., 3:4] < 0, -q, q)
-    v = q[..., :3]
-    s = np.linalg.norm(v, axis=-1)
-    ang = 2.0 * np.arctan2(s, q[..., 3])
-    scale = np.where(s > 1e-9, ang / np.maximum(s, 1e-12), 2.0)
-    return v * scale[..., None]
-
-
-def rotvec_to_quat(r: np.ndarray) -> np.ndarray:
-    r = np.asarray(r, dtype=float)
-    ang = np.linalg.norm(r, axis=-1)
-    half = 0.5 * ang
-    k = np.where(ang > 1e-12, np.sin(half) / np.maximum(ang, 1e-12), 0.5)
-    return np.concatenate([r * k[..., None], np.cos(half)[..., None]], axis=-1)
 
 
 def quat_from_euler_xyz(rx: float, ry: float, rz: float) -> np.ndarray:

@@ -32,22 +32,56 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     return m
 
 
-def axis_angle_to_quat(axis: np.ndarray, angle: float) -> np.ndarray:
+def axis_angle_to_quat(axis: np.ndarray, angle) -> np.ndarray:
+    """axis (..., 3) (normalized here; a zero axis gives the identity), angle (...) rad -> (..., 4)."""
     axis = np.asarray(axis, dtype=float)
-    axis = axis / np.linalg.norm(axis)
-    s = np.sin(angle / 2)
-    return np.array([axis[0] * s, axis[1] * s, axis[2] * s, np.cos(angle / 2)])
+    n = np.linalg.norm(axis, axis=-1, keepdims=True)
+    u = np.where(n > 1e-9, axis / np.maximum(n, 1e-9), 0.0)
+    h = 0.5 * np.asarray(angle, dtype=float)[..., None]
+    q = np.concatenate([u * np.sin(h), np.cos(h)], axis=-1)
+    return np.where(n > 1e-9, q, np.array([0.0, 0.0, 0.0, 1.0]))
 
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array([
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    ])
+    """Hamilton product of (..., 4) quaternions (x, y, z, w)."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        axis=-1,
+    )
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=float)
+    return np.concatenate([-q[..., :3], q[..., 3:]], axis=-1)
+
+
+def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis * angle, angle in [0, pi]) of unit quaternions (..., 4) -> (..., 3)."""
+    q = np.asarray(q, dtype=float)
+    q = np.where(q[..., 3:4] < 0, -q, q)
+    v = q[..., :3]
+    s = np.linalg.norm(v, axis=-1)
+    ang = 2.0 * np.arctan2(s, q[..., 3])
+    scale = np.where(s > 1e-9, ang / np.maximum(s, 1e-12), 2.0)
+    return v * scale[..., None]
+
+
+def rotvec_to_quat(r: np.ndarray) -> np.ndarray:
+    """Quaternions (..., 4) of rotation vectors (..., 3)."""
+    r = np.asarray(r, dtype=float)
+    ang = np.linalg.norm(r, axis=-1)
+    half = 0.5 * ang
+    k = np.where(ang > 1e-12, np.sin(half) / np.maximum(ang, 1e-12), 0.5)
+    return np.concatenate([r * k[..., None], np.cos(half)[..., None]], axis=-1)
 
 
 def rest_pose(spec: HumanoidSpec) -> list:
