@@ -31,8 +31,7 @@ MIN_FLIGHT_S = 0.05  # a hop counts when both feet are off the ground at least t
 # first-order dynamics (Thelen 2003, 10/40 ms) the stiff stable-PD walk layer falls within 0.1 s
 # (measured); options={"activation_dynamics": "first_order"} or {"fatigue": True} select them.
 DEFAULT_ACTIVATION_DYNAMICS = "none"  # faster than this = the simulation diverged
-FOOT_LINKS = ("right_ankle", "left_ankle")
-END_EFFECTORS = ("right_wrist", "left_wrist", "right_ankle", "left_ankle", "neck")
+HUMANOID_PELVIS_M = 0.889540  # the humanoid's standing pelvis height; other characters scale the fall height
 
 
 def _yaw(quat) -> float:
@@ -55,11 +54,14 @@ def _quat_angle(q1, q2) -> float:
 class Recorder:
     """Outcome measures against the reference, evaluated at RECORD_HZ."""
 
-    def __init__(self, sim: MuscleSim, layer, config: EpisodeConfig, loop: bool, cycle_s: float):
+    def __init__(self, sim: MuscleSim, layer, config: EpisodeConfig, loop: bool, cycle_s: float, character=None):
+        from .control.rig import rig_for
+
         self.sim, self.layer, self.cfg = sim, layer, config
         spec = sim.spec
-        self.ee_links = [spec.bodies[n].index for n in END_EFFECTORS]
-        self.foot_links = {spec.bodies[n].index for n in FOOT_LINKS}
+        rig = rig_for(character)
+        self.ee_links = [spec.bodies[n].index for n in rig.end_effectors]
+        self.foot_links = {spec.bodies[n].index for n in rig.foot_bodies}
         self.link_names = {b.index: b.name for b in spec.bodies.values()}
         self.loop, self.cycle_s = loop, cycle_s
         self.anchor_cycle = -1
@@ -67,7 +69,8 @@ class Recorder:
         self.track_err: list[float] = []
         self.ee_dev: list[float] = []
         self.pelvis_dev: list[float] = []
-        self.fall_height_m = config.fall_height_m if config.fall_height_m is not None else DEFAULT_FALL_HEIGHT_M
+        default = DEFAULT_FALL_HEIGHT_M if rig.name == "humanoid" else DEFAULT_FALL_HEIGHT_M * rig.pelvis_height_m / HUMANOID_PELVIS_M
+        self.fall_height_m = config.fall_height_m if config.fall_height_m is not None else default
 
     def check_survival(self, state) -> str:
         if not (np.all(np.isfinite(state.base_pos)) and np.all(np.isfinite(state.base_lin_vel))):
@@ -178,7 +181,7 @@ def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0,
     coord_every = int(config.options.get("coordinator_every", policy.coordinator_every))
     clip_frames = int(math.floor(n_steps * dt * RECORD_HZ + 1e-6))  # frames of the simulated duration
     success_frames = config.success_frames if config.success_frames is not None else clip_frames
-    recorder = Recorder(sim, layer, config, policy.loop, policy.cycle_s)
+    recorder = Recorder(sim, layer, config, policy.loop, policy.cycle_s, character)
 
     M = sim.muscles.M
     a_target = np.zeros(M)

@@ -587,9 +587,9 @@ def _files_hashes(plan: SweepPlan, character) -> dict[str, dict[str, str]]:
     clips: list[str] = []
     policies: list[str] = []
     for motion in sorted({c.motion for c in plan.configs}):
-        clips += _motion_files(motion, pkg)
+        clips += _motion_files(motion, pkg, character)
     for motion, policy in sorted({(c.motion, c.policy or "") for c in plan.configs}):
-        policies += [policy] if policy else _default_policy_files(motion, pkg)
+        policies += [policy] if policy else _default_policy_files(motion, pkg, character)
 
     def hashes(paths):
         out = {}
@@ -601,13 +601,13 @@ def _files_hashes(plan: SweepPlan, character) -> dict[str, dict[str, str]]:
     return {"model": hashes(model_files), "clips": hashes(clips), "policies": hashes(policies)}
 
 
-def _motion_files(motion: str, pkg: Path) -> list[str]:
+def _motion_files(motion: str, pkg: Path, character=None) -> list[str]:
     if os.path.isfile(motion):
         return [motion]
     with contextlib.suppress(Exception):
         from .control.policy import motion_source
 
-        return [str(motion_source(motion)[1])]
+        return [str(motion_source(motion, character)[1])]
     with contextlib.suppress(Exception):
         from .motion.clips import resolve_motion_path
 
@@ -615,8 +615,10 @@ def _motion_files(motion: str, pkg: Path) -> list[str]:
     return []
 
 
-def _default_policy_files(motion: str, pkg: Path) -> list[str]:
+def _default_policy_files(motion: str, pkg: Path, character=None) -> list[str]:
     """The checkpoint an episode without --policy loads (none: a policy built in code)."""
+    if character is not None and getattr(character, "source", None) is not None:
+        return []  # imported models: the tracking policy is built in code from the clip
     with contextlib.suppress(Exception):
         from .control.policy import builtin_policy_path, motion_source
 
@@ -632,7 +634,7 @@ def _default_policy_files(motion: str, pkg: Path) -> list[str]:
     return []
 
 
-def preflight(plan: SweepPlan) -> None:
+def preflight(plan: SweepPlan, character=None) -> None:
     """Fail before any episode when a clip or policy file the real simulation needs is missing
     (otherwise every episode would be recorded as an error)."""
     for motion in sorted({c.motion for c in plan.configs}):
@@ -641,8 +643,8 @@ def preflight(plan: SweepPlan) -> None:
         except ImportError:
             return
         try:
-            _, path = motion_source(motion)
-        except FileNotFoundError as e:
+            _, path = motion_source(motion, character)
+        except (FileNotFoundError, ValueError) as e:
             raise SweepError(str(e)) from None
         if not os.path.isfile(path):
             raise SweepError(f"motion {motion!r}: clip file {path} is missing (is this motion installed?)")
@@ -1013,7 +1015,7 @@ def run_sweep(
         "status": "running",
     }
     if fn_ref == DEFAULT_EPISODE_FN:
-        preflight(plan)
+        preflight(plan, character)
     check_dir(out, plan)  # before the lock file is created: a refused directory stays untouched
     with _dir_lock(out):
         manifest = _prepare_dir(out, plan, character, run_info)

@@ -54,8 +54,19 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def motion_source(motion: str) -> tuple[str, str]:
-    """(motion id, path of the file that defines it) for a built-in name or a path."""
+def _mass_model(character):
+    return getattr(character, "source", None) if character is not None else None
+
+
+def motion_source(motion: str, character: Character | None = None) -> tuple[str, str]:
+    """(motion id, path of the file that defines it) for a built-in name or a path.
+
+    For an imported MASS model a name is one of its own clips (<model dir>/motion/NAME.bvh)."""
+    if _mass_model(character) is not None:
+        from ..motion.mass_clips import resolve_mass_motion
+
+        path = resolve_mass_motion(character.source, motion)
+        return path.stem, str(path)
     if motion == "walk":
         from ..motion.deepmimic import deepmimic_motion_path
 
@@ -71,16 +82,29 @@ def motion_source(motion: str) -> tuple[str, str]:
     return p.stem, str(p)
 
 
-def make_layer(kind: str, motion: str, config: dict):
+def load_reference(motion: str, character: Character | None = None):
+    """The clip as a ReferenceTrajectory on the character's own joints."""
+    if _mass_model(character) is not None:
+        from ..motion.mass_clips import load_mass_motion
+
+        return load_mass_motion(character.source, motion)
+    from ..motion.clips import load_motion
+
+    return load_motion(motion)
+
+
+def make_layer(kind: str, motion: str, config: dict, character: Character | None = None):
     if kind == "deepmimic_walk":
+        if _mass_model(character) is not None:
+            raise PolicyError(f"the DeepMimic walk layer drives only the built-in humanoid, not {character.name!r}")
         from .deepmimic import DeepMimicWalkLayer
 
         return DeepMimicWalkLayer(**config)
     if kind == "tracking":
-        from ..motion.clips import load_motion
         from .tracking import TrackingLayer
 
-        return TrackingLayer(load_motion(motion), **config)
+        mass = _mass_model(character) is not None
+        return TrackingLayer(load_reference(motion, character), character=character if mass else None, **config)
     raise PolicyError(f"unknown trajectory layer kind {kind!r} (expected deepmimic_walk or tracking)")
 
 
@@ -99,13 +123,14 @@ def make_coordinator(kind: str, character: Character, config: dict, state_dict=N
 
 
 def default_policy(motion: str, character: Character, coordinator: str | None = None) -> Policy:
-    """The built-in policy of a motion: DeepMimic walk layer, or the tracking layer for other clips."""
-    mid, src = motion_source(motion)
-    kind = "deepmimic_walk" if mid == "walk" else "tracking"
+    """The built-in policy of a motion: DeepMimic walk layer (humanoid walk), or the tracking layer
+    (every other clip, and every clip of an imported MASS model)."""
+    mid, src = motion_source(motion, character)
+    kind = "deepmimic_walk" if mid == "walk" and _mass_model(character) is None else "tracking"
     # walk: mass matrix and bias forces of the stable PD every 2nd step (120 Hz): measured torque-only
     # 10/10 seeds walk 20 s, straighter paths than every step, ~15% faster
     cfg = {"mass_matrix_every": 2, "bias_every": 2} if kind == "deepmimic_walk" else {}
-    layer = make_layer(kind, motion, cfg)
+    layer = make_layer(kind, motion, cfg, character)
     coord_kind = coordinator or "static_optimization"
     coord = make_coordinator(coord_kind, character, {})
     return _assemble(layer, coord, mid, sha256_file(src), {"trajectory_layer": {"kind": kind, "config": cfg}})
@@ -113,9 +138,11 @@ def default_policy(motion: str, character: Character, coordinator: str | None = 
 
 def _assemble(layer, coord, mid, clip_sha, meta) -> Policy:
     ref = layer.reference
-    loop = bool(getattr(ref, "loop", False)) and mid == "walk"
+    loop = bool(getattr(ref, "loop", False)) and mid in ("walk", "run")
+    # cycle_s: one gait cycle for clips repeated at load time (MASS walk), else the clip
     return Policy(layer=layer, coordinator=coord, motion_id=mid, clip_sha256=clip_sha, loop=loop,
-                  cycle_s=float(ref.duration_s), clip_duration_s=float(ref.duration_s), meta=meta)
+                  cycle_s=float(getattr(ref, "cycle_s", ref.duration_s)), clip_duration_s=float(ref.duration_s),
+                  meta=meta)
 
 
 def save_policy(path: str | Path, policy: Policy, character: Character, training: dict | None = None,
@@ -183,9 +210,9 @@ def load_policy(path: str | None, motion: str, character: Character, options: di
     """The policy for an episode: `path`, else the motion's shipped checkpoint, else the default."""
     options = options or {}
     if path is None:
-        mid, _ = motion_source(motion)
+        mid, _ = motion_source(motion, character)
         cand = builtin_policy_path(mid)
-        if mid in BUILTIN_MOTIONS and cand.exists():
+        if _mass_model(character) is None and mid in BUILTIN_MOTIONS and cand.exists():
             path = str(cand)
         else:
             return default_policy(motion, character, options.get("coordinator"))
@@ -194,13 +221,13 @@ def load_policy(path: str | None, motion: str, character: Character, options: di
     if chc["id"] != character.name or chc["muscle_sha256"] != character.muscles.sha256:
         raise PolicyError(f"{path}: made for character {chc['id']!r} (muscle set {chc['muscle_sha256'][:12]}), "
                           f"not {character.name!r} (muscle set {character.muscles.sha256[:12]})")
-    mid, src = motion_source(motion)
+    mid, src = motion_source(motion, character)
     clip_sha = sha256_file(src)
     if ck["motion"]["clip_sha256"] != clip_sha:
         raise PolicyError(f"{path}: made for clip {ck['motion']['id']!r} (sha256 {ck['motion']['clip_sha256'][:12]}), "
                           f"not {motion!r} (sha256 {clip_sha[:12]})")
     tl = ck["trajectory_layer"]
-    layer = make_layer(tl["kind"], motion, tl.get("config", {}))
+    layer = make_layer(tl["kind"], motion, tl.get("config", {}), character)
     co = ck["coordinator"]
     kind = options.get("coordinator") or co["kind"]
     if kind != co["kind"] and kind in ck.get("alternates", {}):

@@ -32,26 +32,21 @@ from deficit.control.kinematics import (
     GRAVITY, Kinematics, cross3, inertia_from_pybullet, quat_conj, quat_mul, quat_to_mat, quat_to_rotvec,
     rotvec_to_quat, state_velocity,
 )
+from deficit.control.rig import KD, KP, REALISTIC_LIMITS, Rig, humanoid_rig, joint_kind, rig_for  # noqa: F401
 from deficit.model.humanoid import humanoid_spec
-from deficit.motion.trajectory import ReferenceTrajectory, quat_slerp
+from deficit.motion.trajectory import ReferenceTrajectory, quat_slerp  # noqa: F401
 
 SIM_HZ = 240.0
 DT = 1.0 / SIM_HZ
+# the built-in humanoid's foot (the rig holds every character's own)
 SOLE_POINT = np.array([0.045, -0.05, 0.0])
 SOLE_HALF = np.array([0.0885, 0.045])  # half length (x), half width (z) of the foot box
 FOOT_LINKS = ("right_ankle", "left_ankle")
 END_EFFECTORS = ("right_wrist", "left_wrist", "right_ankle", "left_ankle", "neck")
 
-# DeepMimic's PD gains for this humanoid (humanoid3d character file), per joint
-KP = {"chest": 1000, "neck": 100, "hip": 500, "knee": 500, "ankle": 400, "shoulder": 400, "elbow": 300}
-KD = {"chest": 100, "neck": 10, "hip": 50, "knee": 50, "ankle": 40, "shoulder": 40, "elbow": 30}
-
-# realistic caps for a 45 kg body, N·m (brief)
-REALISTIC_LIMITS = {"chest": 80, "neck": 20, "hip": 90, "knee": 80, "ankle": 60, "shoulder": 40, "elbow": 20}
-
 
 def _kind(joint: str) -> str:
-    return joint.split("_")[-1]
+    return joint_kind(joint)
 
 
 def _mat_to_quat(R: np.ndarray) -> np.ndarray:
@@ -60,22 +55,17 @@ def _mat_to_quat(R: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(R).as_quat()
 
 
-def torque_limit_vector(limits: dict | None = None) -> np.ndarray:
-    """(28,) per-dof caps from {'hip': 90, ...} (joint kind) or {'right_hip': 90, ...}."""
-    limits = limits or REALISTIC_LIMITS
-    spec = humanoid_spec()
-    out = []
-    for d in spec.dof_names:
-        j = d.split(".")[0]
-        out.append(limits.get(j, limits.get(_kind(j), np.inf)))
-    return np.asarray(out, dtype=float)
+def torque_limit_vector(limits: dict | None = None, rig: Rig | None = None) -> np.ndarray:
+    """Per-dof caps from {'hip': 90, ...} (joint class) or {'right_hip': 90, ...} (default: the humanoid)."""
+    return (rig or humanoid_rig(humanoid_spec())).torque_limits(limits)
 
 
 class _Resampled:
     """The reference sampled at the simulation rate with velocities, COM and end effectors."""
 
-    def __init__(self, ref: ReferenceTrajectory, kin: Kinematics, hz: float = SIM_HZ):
+    def __init__(self, ref: ReferenceTrajectory, kin: Kinematics, rig: Rig, hz: float = SIM_HZ):
         self.hz = hz
+        self.act = kin.act
         n = int(round(ref.duration_s * hz)) + 1
         self.n = n
         act = kin.act
@@ -122,17 +112,17 @@ class _Resampled:
             self.next_flight[k] = nxt if not air[k] else -1
         # kinematics of the reference
         self.com = np.zeros((n, 3))
-        self.ee = np.zeros((n, len(END_EFFECTORS), 3))
+        self.ee = np.zeros((n, len(rig.end_effectors), 3))
         self.soles = np.zeros((n, 2, 3))
-        ee_idx = [kin.body_index[b] for b in END_EFFECTORS]
-        foot_idx = [kin.body_index[b] for b in FOOT_LINKS]
+        ee_idx = [kin.body_index[b] for b in rig.end_effectors]
+        foot_idx = [kin.body_index[rig.foot[s]] for s in ("right", "left")]
         self.joint_lists = []
         for i in range(n):
             F = kin.fk(self.root_pos[i], self.root_quat[i], self.joint_list(i))
             self.com[i] = F.com_total
             self.ee[i] = F.pos[ee_idx]
             for s, b in enumerate(foot_idx):
-                self.soles[i, s] = F.pos[b] + F.R[b] @ SOLE_POINT
+                self.soles[i, s] = F.pos[b] + F.R[b] @ rig.sole_point
         # smooth velocities/accelerations: cubic splines through the clip's own frames
         from scipy.interpolate import make_interp_spline
 
@@ -141,7 +131,16 @@ class _Resampled:
         com_f = np.array([kin.fk(ref.root_pos[f], ref.root_quat[f], {k: ref.joint_q[k][f] for k in ref.joint_q}).com_total
                           for f in range(ref.num_frames)])
         deg = 3 if ref.num_frames > 3 else 1
+        cutoff = getattr(ref, "lowpass_hz", None)
         for attr, data in (("com", com_f), ("root", np.asarray(ref.root_pos, float))):
+            if cutoff and ref.num_frames > 12:
+                # mocap: velocities and accelerations of the low-passed trajectory (biomechanics'
+                # usual 6 Hz Butterworth, zero lag); differentiating raw 120 fps markers gave 3 g
+                # of pelvis acceleration on MASS's walk and made the character bounce
+                from scipy.signal import butter, filtfilt
+
+                b_, a_ = butter(2, cutoff / (0.5 * ref.fps))
+                data = filtfilt(b_, a_, data, axis=0, padtype="odd")
             sp = make_interp_spline(tf, data, k=deg, axis=0)
             setattr(self, attr + "_vel", sp.derivative(1)(ts))
             setattr(self, attr + "_acc", sp.derivative(2)(ts) if deg > 1 else np.zeros((n, 3)))
@@ -149,7 +148,7 @@ class _Resampled:
     def joint_list(self, i: int) -> list:
         if self._order is None:
             self._order = [(j.kind == "spherical", (self.sph if j.kind == "spherical" else self.rev).index(j.name))
-                           for j in humanoid_spec().actuated_joints]
+                           for j in self.act]
         return [self.q_sph[i, k] if is_s else float(self.q_rev[i, k]) for is_s, k in self._order]
 
     def index(self, t_s: float) -> int:
@@ -189,6 +188,11 @@ class TrackingLayer:
         place_abs: float = 0.5,
         place_abs_max: float = 0.03,
         corner_contact: bool = True,
+        swing_cd: float | None = None,
+        swing_cv: float | None = None,
+        swing_max_rad: float = 0.4,
+        walking: bool | None = None,
+        character=None,
     ):
         self.reference = reference
         self.name = f"tracking:{reference.name}"
@@ -200,14 +204,25 @@ class TrackingLayer:
             late_takeoff_s=late_takeoff_s, placement_kv=placement_kv, placement_gain=placement_gain,
             am_gain=am_gain, early_takeoff=early_takeoff, drift_gain=drift_gain, drift_vmax=drift_vmax,
             place_abs=place_abs, place_abs_max=place_abs_max, corner_contact=corner_contact,
+            swing_cd=swing_cd, swing_cv=swing_cv, swing_max_rad=swing_max_rad, walking=walking,
         )
+        if walking is None:  # a looping clip without flight phases
+            walking = bool(getattr(reference, "loop", False)) and not self._has_flight(reference)
+        self.params["walking"] = walking
+        if swing_cd is None:  # SIMBICON-style swing-foot placement: walking clips only
+            self.params["swing_cd"] = 0.5 if walking else 0.0
+        if swing_cv is None:
+            self.params["swing_cv"] = 0.2 if walking else 0.0
         if am_gain is None:  # angular-momentum damping through the centre of pressure: jumps only
             c = reference.contacts
             self.params["am_gain"] = 25.0 if self._has_flight(reference) else 0.0
         if drift_gain is None:  # pull back toward the clip's absolute position: jumps only
             self.params["drift_gain"] = 0.7 if self._has_flight(reference) else 0.0
-        self.spec = humanoid_spec()
+        self.character = character
+        self.rig = rig_for(character)
+        self.spec = self.rig.spec
         self.kin = Kinematics(self.spec)
+        self.nd = len(self.spec.dof_names)
         self._ref = None
         self._setup_gains()
 
@@ -218,20 +233,13 @@ class TrackingLayer:
 
     # ------------------------------------------------------------------------------------------
     def _setup_gains(self):
-        spec, kin = self.spec, self.kin
+        spec, kin, rig = self.spec, self.kin, self.rig
         g = self.params["gain_scale"]
-        kp, kd = [], []
-        for d in spec.dof_names:
-            k = _kind(d.split(".")[0])
-            kp.append(KP[k] * g)
-            kd.append(KD[k] * g)
-        self.kp = np.array(kp)
-        self.kd = np.array(kd)
-        self.dof_joint = [d.split(".")[0] for d in spec.dof_names]
-        self.leg_dofs = {}
-        for side in ("right", "left"):
-            self.leg_dofs[side] = np.array([i for i, j in enumerate(self.dof_joint) if j.startswith(side) and _kind(j) in ("hip", "knee", "ankle")])
-        self.sph_slices = []  # (dof slice in 28, index in q_sph)
+        self.kp = rig.kp * g
+        self.kd = rig.kd * g
+        self.dof_joint = rig.dof_joint
+        self.leg_dofs = {side: rig.leg_dofs(side) for side in ("right", "left")}
+        self.sph_slices = []  # (dof slice, index in q_sph)
         self.rev_dofs = []
         s, r, k = 0, 0, 0
         for j in kin.act:
@@ -244,18 +252,22 @@ class TrackingLayer:
         self.sph_slices = np.array(self.sph_slices)
         self.rev_dofs = np.array(self.rev_dofs)
         self.sph_dof_idx = (self.sph_slices[:, None] + np.arange(3)[None, :]).ravel()
-        self.hip_dofs = {s: kin.dof_slices[f"{s}_hip"] for s in ("right", "left")}
-        self.ankle_dofs = {s: kin.dof_slices[f"{s}_ankle"] for s in ("right", "left")}
-        self.foot_body = {s: kin.body_index[f"{s}_ankle"] for s in ("right", "left")}
-        self.thigh_body = {s: kin.body_index[f"{s}_hip"] for s in ("right", "left")}
-        self.trunk_bodies = [kin.body_index[b] for b in ("root", "chest", "neck")]
+        self.hip_dofs = {s: kin.dof_slices[rig.leg_joints[s][0]] for s in ("right", "left")}
+        self.ankle_dofs = {s: kin.dof_slices[rig.leg_joints[s][2]] for s in ("right", "left")}
+        self.foot_body = {s: kin.body_index[rig.foot[s]] for s in ("right", "left")}
+        self.thigh_body = {s: kin.body_index[rig.thigh[s]] for s in ("right", "left")}
+        self.shank_body = {s: kin.body_index[rig.shank[s]] for s in ("right", "left")}
+        self.trunk_bodies = [kin.body_index[b] for b in rig.trunk_bodies]
+        self.sole_point = rig.sole_point
+        self.sole_half = rig.sole_half
+        self._corners = np.array([[sx * rig.sole_half[0], 0.0, sz * rig.sole_half[1]] for sx in (-1, 1) for sz in (-1, 1)])
         self._sph_index = {j.name: k for k, j in enumerate([j for j in kin.act if j.kind == "spherical"])}
         # for gravity compensation: dof -> its body (joint child)
         self.dof_body = kin.dof_body[6:]
 
     def _ensure_ref(self):
         if self._ref is None:
-            self._ref = _Resampled(self.reference, self.kin)
+            self._ref = _Resampled(self.reference, self.kin, self.rig)
             self._ref.mass_key = tuple(self.kin.mass)
         return self._ref
 
@@ -293,9 +305,9 @@ class TrackingLayer:
         low = np.inf
         for s in ("right", "left"):
             b = self.foot_body[s]
-            for cx in (-SOLE_HALF[0], SOLE_HALF[0]):
-                for cz in (-SOLE_HALF[1], SOLE_HALF[1]):
-                    pt = F.pos[b] + F.R[b] @ (SOLE_POINT + np.array([cx, 0.0, cz]))
+            for cx in (-self.sole_half[0], self.sole_half[0]):
+                for cz in (-self.sole_half[1], self.sole_half[1]):
+                    pt = F.pos[b] + F.R[b] @ (self.sole_point + np.array([cx, 0.0, cz]))
                     low = min(low, pt[1])
         root_pos[1] -= low - 0.0005
         lin = ref.root_vel[0] + rng.normal(0.0, pr["init_vel_noise"], 3) * np.array([1, 0.2, 1])
@@ -321,7 +333,7 @@ class TrackingLayer:
         qd = v[6:]
         # --- which feet support: the clip's contacts, confirmed by the actual feet ------------
         c_ref = ref.contacts[i]
-        soles_y = {sd: (F.pos[self.foot_body[sd]] + F.R[self.foot_body[sd]] @ SOLE_POINT)[1] for sd in ("right", "left")}
+        soles_y = {sd: (F.pos[self.foot_body[sd]] + F.R[self.foot_body[sd]] @ self.sole_point)[1] for sd in ("right", "left")}
         down = {sd: soles_y[sd] < pr["contact_height_m"] for sd in soles_y}
         if pr["corner_contact"]:
             # a supporting foot is down when any sole corner is near the ground (a tilted foot on
@@ -357,15 +369,18 @@ class TrackingLayer:
         qr_rev = ref.q_rev[i]
         if airborne_ref:
             qr_sph = self._flight_targets(F, v, ref, i, qr_sph, t_s)
-        e = np.empty(28)
+        elif len(ref_stance) == 1 and (pr["swing_cd"] or pr["swing_cv"]):
+            qr_sph = self._swing_targets(F, v, ref, i, qr_sph, ref_stance[0])
+        nd = self.nd
+        e = np.empty(nd)
         e[self.sph_dof_idx] = quat_to_rotvec(quat_mul(quat_conj(q_sph), qr_sph)).ravel()
         e[self.rev_dofs] = qr_rev - q_rev
-        qd_ref = np.empty(28)
+        qd_ref = np.empty(nd)
         qd_ref[self.sph_dof_idx] = ref.w_sph[i].ravel()
         qd_ref[self.rev_dofs] = ref.w_rev[i]
         kp, kd = self.kp, self.kd
         if airborne_ref:
-            gs = np.ones(28)
+            gs = np.ones(nd)
             for s in ("right", "left"):
                 gs[self.leg_dofs[s]] = pr["flight_gain_scale"]
             kp, kd = kp * gs, kd * gs
@@ -374,11 +389,11 @@ class TrackingLayer:
         if self._M is None or self._step % pr["mass_matrix_every"] == 0 or airborne_ref != getattr(self, "_air_prev", False):
             M = F.mass_matrix()
             A = M.copy()
-            A[np.arange(6, 34), np.arange(6, 34)] += DT * kd
+            A[np.arange(6, 6 + nd), np.arange(6, 6 + nd)] += DT * kd
             self._M = M
             self._Ainv = np.linalg.inv(A)
         self._air_prev = airborne_ref
-        full = np.zeros(34)
+        full = np.zeros(6 + nd)
         full[6:] = tau_pd
         tau = (self._M @ (self._Ainv @ full))[6:]
         # --- gravity compensation of free joints and balance through the stance legs ------------
@@ -388,14 +403,12 @@ class TrackingLayer:
         return tau
 
     # ------------------------------------------------------------------------------------------
-    _CORNERS = np.array([[sx * SOLE_HALF[0], 0.0, sz * SOLE_HALF[1]] for sx in (-1, 1) for sz in (-1, 1)])
-
     def _sole_low(self, F) -> dict:
         """Height of each foot's lowest sole corner."""
         out = {}
         for sd in ("right", "left"):
             b = self.foot_body[sd]
-            pts = F.pos[b] + (SOLE_POINT + self._CORNERS) @ F.R[b].T
+            pts = F.pos[b] + (self.sole_point + self._corners) @ F.R[b].T
             out[sd] = float(pts[:, 1].min())
         return out
 
@@ -421,7 +434,7 @@ class TrackingLayer:
         Jc = F.com_jacobian()
         c = F.com_total
         cv = Jc @ v
-        soles = {s: F.pos[self.foot_body[s]] + F.R[self.foot_body[s]] @ SOLE_POINT for s in ("right", "left")}
+        soles = {s: F.pos[self.foot_body[s]] + F.R[self.foot_body[s]] @ self.sole_point for s in ("right", "left")}
         sides = {"right": 0, "left": 1}
         # COM target relative to the actual supporting feet
         if len(stance) == 2:
@@ -461,7 +474,7 @@ class TrackingLayer:
             dcop = np.array([Ld[2] / fy, -Ld[0] / fy])
             cop = cop + dcop
         sxz = np.array([soles[s][[0, 2]] for s in stance])
-        half = SOLE_HALF - pr["cop_margin"]
+        half = self.sole_half - pr["cop_margin"]
         cop_c = np.clip(cop, sxz.min(0) - half, sxz.max(0) + half)
         if np.any(cop_c != cop):  # the angular-momentum shift has priority over the COM force
             Fc[[0, 2]] = (c[[0, 2]] - (cop_c - dcop)) * max(Fc[1], 1e-6) / h
@@ -523,12 +536,53 @@ class TrackingLayer:
         cx = sole[0] - o[0]
         cz = sole[2] - o[2]
         m = self.params["cop_margin"]
-        dx_c = np.clip(dx, cx - SOLE_HALF[0] + m, cx + SOLE_HALF[0] - m)
-        dz_c = np.clip(dz, cz - SOLE_HALF[1] + m, cz + SOLE_HALF[1] - m)
+        sh = self.sole_half
+        dx_c = np.clip(dx, cx - sh[0] + m, cx + sh[0] - m)
+        dz_c = np.clip(dz, cz - sh[1] + m, cz + sh[1] - m)
         tw = tw.copy()
         tw[2] = -(dx_c * fy + hgt * Fi[0])
         tw[0] = dz_c * fy + hgt * Fi[2]
         return R.T @ tw
+
+    def _flat_stance_feet(self, F, qr_sph, stance) -> np.ndarray:
+        """Walking: each stance ankle's target lays the sole flat on the ground under the actual shank,
+        keeping the foot's present heading (no twist against the ground's friction)."""
+        qr_sph = qr_sph.copy()
+        for sd in stance:
+            fb = self.foot_body[sd]
+            fwd = F.R[fb][:, 0]
+            yaw = np.arctan2(-fwd[2], fwd[0])
+            c, s_ = np.cos(yaw), np.sin(yaw)
+            R_flat = np.array([[c, 0.0, s_], [0.0, 1.0, 0.0], [-s_, 0.0, c]])
+            ak = self._sph_index[self.rig.leg_joints[sd][2]]
+            q = _mat_to_quat(F.R[self.shank_body[sd]].T @ R_flat)
+            qr_sph[ak] = q if np.dot(q, qr_sph[ak]) >= 0 else -q
+        return qr_sph
+
+    def _swing_targets(self, F, v, ref, i, qr_sph, stance: str):
+        """Single support of a walk: the swing thigh keeps the reference's world orientation and is
+        rotated so the foot lands farther when the COM is ahead of / faster than the reference
+        relative to the stance foot (SIMBICON, Yin et al. 2007: theta = theta_ref + cd d + cv v,
+        here as foot displacement cd (d - d_ref) + cv (v - v_ref))."""
+        pr = self.params
+        sw = "left" if stance == "right" else "right"
+        si = 0 if stance == "right" else 1
+        c = F.com_total
+        cv = F.com_jacobian() @ v
+        fb = self.foot_body[stance]
+        sole = F.pos[fb] + F.R[fb] @ self.sole_point
+        d_err = (c - sole) - (ref.com[i] - ref.soles[i, si])
+        v_err = cv - ref.com_vel[i]
+        delta = pr["swing_cd"] * d_err + pr["swing_cv"] * v_err
+        L = self.rig.leg_length_m
+        rot = np.clip(np.array([-delta[2] / L, 0.0, delta[0] / L]), -pr["swing_max_rad"], pr["swing_max_rad"])
+        qr_sph = qr_sph.copy()
+        hk = self._sph_index[self.rig.leg_joints[sw][0]]
+        Rp = F.R[1]
+        R_thigh_w = quat_to_mat(rotvec_to_quat(rot)) @ (quat_to_mat(ref.root_quat[i]) @ quat_to_mat(qr_sph[hk]))
+        qr_sph[hk] = _mat_to_quat(Rp.T @ R_thigh_w)
+        self.last = dict(swing_delta=delta, swing=sw)
+        return qr_sph
 
     def _flight_targets(self, F, v, ref, i, qr_sph, t_s):
         """In flight: legs keep the reference's world orientation (whatever the pelvis does), are
@@ -552,11 +606,11 @@ class TrackingLayer:
         Rp_ref = quat_to_mat(ref.root_quat[i])
         deltas = {}
         for sd, si in (("right", 0), ("left", 1)):
-            hk = self._sph_index[f"{sd}_hip"]
+            hk = self._sph_index[self.rig.leg_joints[sd][0]]
             delta = np.zeros(3)
             if pr["foot_placement"]:
                 fb = self.foot_body[sd]
-                sole = F.pos[fb] + F.R[fb] @ SOLE_POINT
+                sole = F.pos[fb] + F.R[fb] @ self.sole_point
                 # foot relative to the COM: clip vs actual, plus a velocity (Raibert-style) term
                 delta = (ref.soles[i, si] - ref.com[i]) - (sole - c) + pr["placement_kv"] * (cv - ref.com_vel[i])
                 if pr["place_abs"] > 0.0:
@@ -565,7 +619,7 @@ class TrackingLayer:
                     delta[[0, 2]] += np.clip(pr["place_abs"] * (ref.com[j] - c_land)[[0, 2]], -pr["place_abs_max"], pr["place_abs_max"])
                 delta[1] = 0.0
             deltas[sd] = delta
-            L = 0.85
+            L = self.rig.leg_length_m
             # rotation (world) moving the foot by delta: about +Z moves it +x, about +X moves it -z
             rot = pr["placement_gain"] * np.array([-delta[2] / L, 0.0, delta[0] / L])
             rot = np.clip(rot, -0.35, 0.35)
@@ -574,8 +628,8 @@ class TrackingLayer:
             R_hip = Rp.T @ R_thigh_w
             qr_sph[hk] = _mat_to_quat(R_hip)
             # ankle: foot flat in the world given the actual shank
-            ak = self._sph_index[f"{sd}_ankle"]
-            R_shank = F.R[kin.body_index[f"{sd}_knee"]]
+            ak = self._sph_index[self.rig.leg_joints[sd][2]]
+            R_shank = F.R[self.shank_body[sd]]
             qr_sph[ak] = _mat_to_quat(R_shank.T)
         self.last = dict(flight_delta=deltas, t_land=tl)
         return qr_sph
@@ -614,8 +668,8 @@ def run_torque_only(
     p = BulletClient(pybullet.DIRECT)
     try:
         plane = make_world(p)
-        body = load_humanoid(p)
-        spec = humanoid_spec()
+        body = load_humanoid(p) if layer.character is None else layer.character.load(p)
+        spec = layer.spec
         io = StateIO(p, body, spec)
         rng = np.random.default_rng(seed)
         layer.reset(p, body, io, rng)
@@ -623,11 +677,11 @@ def run_torque_only(
         kin = layer.kin
         T = (layer.duration_s if duration_s is None else duration_s) + hold_s
         n = int(round(T * SIM_HZ))
-        lim = torque_limit_vector(torque_limits) if torque_limits is not None else None
-        foot_links = {spec.joint(f).index for f in FOOT_LINKS}
-        peak = np.zeros(28)
-        peak_des = np.zeros(28)
-        ee_idx = [kin.body_index[b] for b in END_EFFECTORS]
+        lim = layer.rig.torque_limits(torque_limits) if torque_limits is not None else None
+        foot_links = {spec.bodies[b].index for b in layer.rig.foot_bodies}
+        peak = np.zeros(layer.nd)
+        peak_des = np.zeros(layer.nd)
+        ee_idx = [kin.body_index[b] for b in layer.rig.end_effectors]
         flights, in_air_since = [], None
         ee_devs, pelvis_dev_max = [], 0.0
         fall_reason, survived, achieved = None, True, True

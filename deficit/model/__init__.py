@@ -44,6 +44,16 @@ class Character:
         return load_urdf_character(p, self.source, base_pos, base_quat)
 
     @property
+    def model_files(self) -> list[str]:
+        """The files that define this character (hashed into sweep manifests)."""
+        if self.source is None:
+            from .humanoid import humanoid_urdf_path
+
+            return [humanoid_urdf_path()] + sorted(str(p) for p in asset_path("").glob("*.yaml"))
+        m = self.source
+        return [str(m.skeleton_path), str(m.muscle_path), str(m.urdf_path)]
+
+    @property
     def muscle_names(self) -> list[str]:
         return [m.name for m in self.muscles.muscles]
 

@@ -63,7 +63,7 @@ LBS_RADIUS_M = 0.08  # MASS: intermediate waypoints closer than this to a joint 
 BASE_MASS_KG = 1e-4  # the floating base carrying the root body (as humanoid.urdf's "base")
 # MASS (faces +Z, right = -X) -> deficit (faces +X, right = +Z): +90 degrees about Y
 SOURCE_TO_WORLD = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
-URDF_VERSION = 3  # bump when the generated URDF changes (part of the cache key)
+URDF_VERSION = 4  # bump when the generated URDF changes (part of the cache key)
 
 # MASS node -> deficit joint name (joint names give the DoF names, e.g. "right_hip.x")
 JOINT_NAMES = {
@@ -609,8 +609,13 @@ def _write_urdf(path: Path, nodes, spec: HumanoidSpec, origin, root, sha, skel_p
     jspec = {j.child: j for j in spec.joints}
     for n in nodes:
         c = W @ (n.body_p - root.joint_p) - origin[n.name]
-        rpy = _rpy(W @ n.body_R)
-        I = _shape_inertia(n)
+        Rb = W @ n.body_R
+        rpy = _rpy(Rb)
+        # inertia in the link frame, off-diagonal terms dropped: PyBullet expresses a spherical joint's
+        # rotation in the child's inertial frame, so a rotated inertial frame (rpy) would make its joint
+        # quaternions disagree with the link frames (measured: 6 cm FK error at the knee). MASS's boxes
+        # are near axis permutations of the link frame, so the dropped terms are small.
+        I = np.diag(Rb @ np.diag(_shape_inertia(n)) @ Rb.T)
         if n.body_type == "Box":
             geom = f'<box size="{f(n.size)}"/>'
         elif n.body_type == "Sphere":
@@ -618,7 +623,7 @@ def _write_urdf(path: Path, nodes, spec: HumanoidSpec, origin, root, sha, skel_p
         else:
             geom = f'<capsule radius="{n.size[0]:.9g}" length="{n.size[1]:.9g}"/>'
         out.append(f'  <link name="{n.name}">')
-        out.append(f'    <inertial><origin xyz="{f(c)}" rpy="{f(rpy)}"/><mass value="{n.mass_kg:.9g}"/>'
+        out.append(f'    <inertial><origin xyz="{f(c)}" rpy="0 0 0"/><mass value="{n.mass_kg:.9g}"/>'
                    f'<inertia ixx="{I[0]:.9g}" ixy="0" ixz="0" iyy="{I[1]:.9g}" iyz="0" izz="{I[2]:.9g}"/></inertial>')
         out.append(f'    <collision><origin xyz="{f(c)}" rpy="{f(rpy)}"/><geometry>{geom}</geometry></collision>')
         out.append(f'    <visual><origin xyz="{f(c)}" rpy="{f(rpy)}"/><geometry>{geom}</geometry></visual>')

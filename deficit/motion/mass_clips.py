@@ -1,0 +1,174 @@
+"""Clips for an imported Lee 2019 (MASS) character: MASS-format BVH files on its own skeleton.
+
+    traj = load_mass_motion(model, "walk")          # <model dir>/motion/walk.bvh
+    traj = load_mass_motion(model, "my_clip.bvh")   # any BVH with the joint names human.xml gives
+
+Each frame is converted by MASS's rule (`MassModel.pose_from_bvh`: every mapped body takes its
+BVH joint's local rotation, root translation cm -> m). Then, for deficit's controllers:
+    ground   the root is lowered/raised so that the lowest sole point over the clip is on the
+             ground (10th percentile of the per-frame lowest point: the stance foot);
+    contacts per foot, from the sole corners' height and horizontal speed (as for every clip);
+    flat feet while a foot is on the ground its ankle is turned so the sole lies flat (keeping the
+             foot's heading), blended in and out over FLAT_BLEND_S: the mocap feet of MASS's walk
+             stand on an edge by up to 2.7 cm, which a controller tracking them would fight;
+    loop     a clip whose last pose repeats its first (walk, run: MASS's "cyclic" clips) has the
+             small mismatch spread over the cycle and is repeated to cover `cover_s` seconds, its
+             root advancing by the stride each cycle.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .bvh import BVHError, read_bvh
+from .trajectory import ReferenceTrajectory, close_loop, repeat_cycles
+
+LOOP_TOL_RAD = 0.35  # first and last pose closer than this (worst joint): a cycle (MASS walk: 0.28, right ankle)
+CONTACT_HEIGHT_M = 0.045  # MASS walk: stance soles sit 0-2.7 cm up (the mocap feet are not flat)
+CONTACT_SPEED_MPS = 1.0  # heel strike and toe-off roll the foot: 0.4 m/s (the humanoid clips') loses double support
+FLAT_BLEND_S = 0.05
+LOWPASS_HZ = 6.0  # mocap velocities/accelerations for the controllers: 6 Hz low-pass (biomechanics' usual)
+DEFAULT_COVER_S = 21.0  # looping clips are repeated to cover a 20 s episode
+
+
+class MassMotionError(ValueError):
+    pass
+
+
+def mass_motion_dir(model) -> Path:
+    return Path(model.skeleton_path).parent / "motion"
+
+
+def available_mass_motions(model) -> list[str]:
+    d = mass_motion_dir(model)
+    return sorted(p.stem for p in d.glob("*.bvh")) if d.is_dir() else []
+
+
+def resolve_mass_motion(model, name_or_path: str | os.PathLike) -> Path:
+    """A clip name (<model dir>/motion/NAME.bvh) or a BVH path -> the file; MassMotionError otherwise."""
+    s = os.fspath(name_or_path)
+    if os.path.isfile(s):
+        return Path(s)
+    cand = mass_motion_dir(model) / f"{s}.bvh"
+    if cand.is_file():
+        return cand
+    avail = available_mass_motions(model)
+    raise MassMotionError(
+        f"motion {s!r} for model mass:{model.skeleton_path.parent}: no file {cand} and no such path; the "
+        f"model's clips are {', '.join(avail) or '(none: its motion/ folder is empty or missing)'}. "
+        "Clips of the built-in humanoid (balance, jumping_jack) are not retargeted to MASS skeletons.")
+
+
+def _sole_points(kin, rig, traj: ReferenceTrajectory) -> dict:
+    corners = rig.sole_corners()
+    out = {"right": [], "left": []}
+    for f in range(traj.num_frames):
+        F = kin.fk(traj.root_pos[f], traj.root_quat[f], {k: v[f] for k, v in traj.joint_q.items()})
+        for s in out:
+            b = kin.body_index[rig.foot[s]]
+            out[s].append(F.pos[b] + corners @ F.R[b].T)
+    return {s: np.asarray(v) for s, v in out.items()}
+
+
+def _flatten_stance_feet(traj: ReferenceTrajectory, kin, rig) -> None:
+    """Turn each stance foot's ankle so its sole is flat (heading kept), blended at the run ends."""
+    from deficit.model.kinematics import quat_mul  # noqa: F401
+    from scipy.spatial.transform import Rotation
+
+    from .trajectory import quat_slerp
+
+    n = traj.num_frames
+    ramp = max(1, int(round(FLAT_BLEND_S * traj.fps)))
+    for si, s in enumerate(("right", "left")):
+        c = np.asarray(traj.contacts[:, si], bool)
+        # weight: 1 inside contact runs, ramping 0 -> 1 over `ramp` frames at both ends
+        w = np.zeros(n)
+        d = np.diff(np.concatenate([[0], c.astype(int), [0]]))
+        for a, b in zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]):
+            for f in range(a, b):
+                # no ramp where a run meets the clip's ends (it continues across the loop seam, and
+                # the episode starts there: the first stance foot must already be flat)
+                up = 1.0 if a == 0 else (f - a + 1) / ramp
+                down = 1.0 if b == n else (b - f) / ramp
+                w[f] = min(1.0, up, down)
+        ankle = rig.leg_joints[s][2]
+        shank = kin.body_index[rig.shank[s]]
+        foot = kin.body_index[rig.foot[s]]
+        q = traj.joint_q[ankle]
+        for f in np.nonzero(w > 0)[0]:
+            F = kin.fk(traj.root_pos[f], traj.root_quat[f], {k: v[f] for k, v in traj.joint_q.items()})
+            fwd = F.R[foot][:, 0]
+            yaw = np.arctan2(-fwd[2], fwd[0])
+            R_flat = Rotation.from_rotvec([0.0, yaw, 0.0]).as_matrix()
+            q_flat = Rotation.from_matrix(F.R[shank].T @ R_flat).as_quat()
+            if np.dot(q_flat, q[f]) < 0:
+                q_flat = -q_flat
+            q[f] = quat_slerp(q[f], q_flat, float(w[f]))
+
+
+def load_mass_motion(model, name_or_path, fps: float | None = None, cover_s: float = DEFAULT_COVER_S) -> ReferenceTrajectory:
+    from deficit.control.kinematics import Kinematics
+    from deficit.control.rig import mass_rig
+
+    from .retarget import detect_contacts
+
+    path = resolve_mass_motion(model, name_or_path)
+    bvh = read_bvh(path)
+    if bvh.num_frames < 2:
+        raise BVHError(str(path), None, f"the clip has {bvh.num_frames} frame(s); expected 2 or more")
+    try:
+        poses = [model.pose_from_bvh(bvh, f) for f in range(bvh.num_frames)]
+    except ValueError as e:
+        raise MassMotionError(f"{path}: {e}") from None
+    joints = model.spec.actuated_joints
+    traj = ReferenceTrajectory(
+        name=path.stem, fps=float(bvh.fps),
+        root_pos=np.array([p[0] for p in poses], float), root_quat=np.array([p[1] for p in poses], float),
+        joint_q={j.name: np.array([p[2][k] for p in poses], float) for k, j in enumerate(joints)},
+        source=str(path))
+    for k, v in traj.joint_q.items():
+        if v.ndim == 2:
+            for i in range(1, len(v)):
+                if np.dot(v[i], v[i - 1]) < 0:
+                    v[i] = -v[i]
+    rig = mass_rig(model)
+    kin = Kinematics(model.spec)
+
+    def ground_and_contacts(t):
+        # 1) the 10th percentile of the per-frame lowest sole point on the ground, contacts from it;
+        # 2) then the median lowest point of the feet in contact (heel strikes dip below it)
+        pts = _sole_points(kin, rig, t)
+        lows = np.stack([pts[s][:, :, 1].min(axis=1) for s in ("right", "left")], axis=1)
+        dy = float(np.percentile(lows.min(axis=1), 10))
+        for _ in range(2):
+            t.contacts = np.stack([detect_contacts(pts[s] - np.array([0.0, dy, 0.0]), t.fps, height_m=CONTACT_HEIGHT_M,
+                                                   speed_mps=CONTACT_SPEED_MPS, ground_y=0.0)
+                                   for s in ("right", "left")], axis=1)
+            if t.contacts.any():
+                dy = float(np.median(lows[t.contacts]))
+        t.root_pos[:, 1] -= dy
+
+    # a cycle: the last pose repeats the first (within LOOP_TOL_RAD) and the root travels; the
+    # mismatch is spread over the cycle before the feet are flattened
+    worst = 0.0
+    for v in traj.joint_q.values():
+        worst = max(worst, 2 * np.arccos(min(1.0, abs(float(v[0] @ v[-1])))) if v.ndim == 2 else abs(float(v[0] - v[-1])))
+    travel = float(np.linalg.norm((traj.root_pos[-1] - traj.root_pos[0])[[0, 2]]))
+    cyclic = worst < LOOP_TOL_RAD and travel > 0.1
+    if cyclic:
+        traj = close_loop(traj)
+    ground_and_contacts(traj)
+    _flatten_stance_feet(traj, kin, rig)
+    ground_and_contacts(traj)
+    if cyclic:
+        one = traj
+        cycles = max(1, int(np.ceil(cover_s / one.duration_s)))
+        traj = repeat_cycles(one, cycles)
+        traj.name = path.stem
+        traj.cycle_s = one.duration_s
+    if fps is not None and abs(float(fps) - traj.fps) > 1e-9:
+        traj = traj.resample(float(fps))
+    traj.lowpass_hz = LOWPASS_HZ  # controllers differentiate the mocap after this low-pass filter
+    return traj
