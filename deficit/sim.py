@@ -62,6 +62,7 @@ class Recorder:
         rig = rig_for(character)
         self.ee_links = [spec.bodies[n].index for n in rig.end_effectors]
         self.foot_links = {spec.bodies[n].index for n in rig.foot_bodies}
+        self.fall_links = [(spec.bodies[n].index, n) for n in rig.fall_bodies]
         self.link_names = {b.index: b.name for b in spec.bodies.values()}
         self.loop, self.cycle_s = loop, cycle_s
         self.anchor_cycle = -1
@@ -80,6 +81,10 @@ class Recorder:
         for link, _force in self.sim.contacts():
             if link not in self.foot_links:
                 return f"body_contact:{self.link_names.get(link, 'base' if link == -1 else str(link))}"
+        p, body = self.sim.p, self.sim.body
+        for link, name in self.fall_links:  # bodies that do not collide (MASS's contact="Off")
+            if p.getAABB(body, link)[0][1] < 0.0:
+                return f"body_contact:{name}"
         if state.base_pos[1] < self.fall_height_m:
             return "pelvis_low"
         return ""

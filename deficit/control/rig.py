@@ -62,6 +62,7 @@ class Rig:
     kd: np.ndarray = field(default=None)
     pelvis_height_m: float = 0.0  # rest-pose pelvis (link 0) height with the feet on the ground
     gain_scale: float = 1.0  # gains and realistic torque caps relative to the 45 kg humanoid's
+    fall_bodies: tuple = ()  # bodies without ground collision whose bounding box reaching the ground is a fall
 
     @property
     def dof_joint(self) -> list[str]:
@@ -174,6 +175,10 @@ def mass_rig(model) -> Rig:
         trunk_bodies=trunk, end_effectors=ee, sole_point=sole_point, sole_half=sole_half,
         leg_length_m=leg_length, gain_class=gain_class, pelvis_height_m=float(model.base_pos[1]),
         gain_scale=spec.mass_kg / HUMANOID_MASS_KG,
+        # MASS's contact="Off" bodies do not collide; all but the shanks (their boxes reach 4 cm from
+        # the ground at toe-off in MASS's walk) count as fallen when their box reaches the ground
+        fall_bodies=tuple(n.name for n in model.nodes if not n.contact and n.name not in
+                          {child[f"{s}_knee"] for s in SIDES}),
     )
     rig.kp, rig.kd = _gains(spec, gain_class, rig.gain_scale)
     return rig

@@ -710,6 +710,8 @@ def run_torque_only(
             cps = p.getContactPoints(bodyA=body, bodyB=plane)
             links = {cp[3] for cp in cps}
             bad = links - foot_links
+            bad |= {spec.bodies[b].index for b in layer.rig.fall_bodies
+                    if p.getAABB(body, spec.bodies[b].index)[0][1] < 0.0}
             if bad and survived:
                 survived = False
                 fall_reason = f"link {sorted(bad)} ({[spec.joints[l].child if l >= 0 else 'base' for l in sorted(bad)]}) touched the ground at t={t:.2f}s"

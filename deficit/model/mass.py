@@ -21,8 +21,8 @@ What is read, and how (the rules of MASS's DART builder and muscle code, re-impl
     frames     each link frame sits at its parent joint's origin with zero rotation at the rest
                pose (deficit's muscle layer assumes world-aligned rest frames); the collision box
                keeps the body's orientation (collision origin rpy) and mass/inertia are the box's.
-               Every body gets its collision box, including MASS's contact="Off" bodies, so that a
-               knee or hand touching the ground is seen as a fall.
+               Every body gets its collision box, but as in MASS only contact="On" bodies (feet and
+               toes) collide; a fall of the others is seen from their bounding boxes.
     world      MASS characters face +Z with their right at -X; deficit's convention is facing +X
                with the right at +Z (Y up in both). The importer rotates the whole model by +90°
                about Y (`SOURCE_TO_WORLD`); lengths, masses, moment arms are unchanged.
@@ -668,8 +668,21 @@ def load_urdf_character(p, model: MassModel, base_pos=None, base_quat=(0, 0, 0, 
     p.changeDynamics(body, -1, linearDamping=0, angularDamping=0)
     for link in range(-1, n):
         p.changeDynamics(body, link, lateralFriction=LINK_FRICTION)
+    # as MASS: only bodies with contact="On" (the feet) collide; the others have no contact at all
+    # (a shank box reaches 4 cm from the ground at toe-off in MASS's own walk). Falls of those bodies
+    # are seen by the recorder from their bounding boxes (deficit.control.rig.Rig.fall_bodies).
+    for j in model.spec.joints:
+        if not _node(model, j.child).contact:
+            p.setCollisionFilterGroupMask(body, j.index, 0, 0)
     disable_motors(p, body)
     return body
+
+
+def _node(model: MassModel, name: str) -> MassNode:
+    for nd in model.nodes:
+        if nd.name == name:
+            return nd
+    raise KeyError(name)
 
 
 def mass_character(arg: str):

@@ -1,0 +1,297 @@
+"""Whole-body inverse-dynamics walking layer: desired joint torques from tracking accelerations,
+with the ground's contact forces as unknowns (Sentis & Khatib 2005; Mistry et al. 2010; the
+"task-space inverse dynamics" family), for walking clips on any character with a rig.
+
+Every 240 Hz step it solves one least-squares problem for the generalized acceleration qdd and
+the contact forces, then takes the joint torques from the equations of motion:
+
+    minimise   |W_dyn (M_b qdd + h_b - J_b^T f)|^2          floating base: no actuation (6 rows)
+             + |W_c (J_c qdd + k_v J_c v)|^2                 stance-foot corners do not move
+             + |W_com (J_com qdd - a_com*)|^2                COM: clip's acceleration + PD to target
+             + |W_o (alpha_pelvis - alpha*)|^2               pelvis orientation (pitch, roll, heading)
+             + |W_j (qdd_j - qdd_j*)|^2                      every joint: PD toward the clip
+             + eps |beta|^2
+    over qdd (free) and beta >= 0, with f = V beta at each sole corner, V the 4 edges of a
+    linearised friction cone (mu), so every corner force pushes and stays inside the cone and
+    the centre of pressure stays on the sole;
+    tau = (M qdd + h - J_c^T f)[joints].
+
+M is deficit's own mass matrix (matches PyBullet's calculateMassMatrix to 7e-4 relative);
+h (gravity, Coriolis, centrifugal) is PyBullet's calculateInverseDynamics at zero acceleration.
+qdd is eliminated in closed form, leaving a non-negative least-squares problem in beta
+(scipy.optimize.nnls, 4 corners x 4 cone edges per stance foot).
+
+Why: with a stance leg between two ball joints (MASS's hip and ankle), the stable-PD tracking
+layer sees a free-floating light leg spinning about the hip-ankle line; its long-axis torques
+are filtered to a few %, and the pelvis twisted about the planted foot (measured on MASS's walk:
+160 degrees in 0.4 s). Here the stance foot is held by the contact model, so the same torques
+hold the pelvis through the leg. The swing foot is placed by SIMBICON feedback on the swing hip
+target (TrackingLayer._swing_targets) and stance ankles keep the sole flat.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import nnls
+
+from deficit.control.kinematics import quat_conj, quat_mul, quat_to_rotvec, state_velocity
+from deficit.control.tracking import DT, TrackingLayer
+
+
+def _clip_norm(x: np.ndarray, m: float) -> np.ndarray:
+    n = float(np.linalg.norm(x))
+    return x if n <= m else x * (m / n)
+
+
+class WholeBodyLayer(TrackingLayer):
+    """Trajectory layer for walking: whole-body inverse dynamics with contact forces."""
+
+    name = "whole_body"
+
+    def __init__(self, reference, character=None, *, omega_legs: float = 14.0, omega_upper: float = 10.0,
+                 omega_swing: float = 18.0, com_kp: float = 30.0, com_kd: float = 10.0, orient_kp: float = 150.0,
+                 orient_kd: float = 25.0, mu: float = 0.7, w_dyn: float = 10.0, w_contact: float = 30.0,
+                 w_com: float = 10.0, w_orient: float = 5.0, w_joint: float = 1.0, contact_kv: float = 20.0,
+                 force_reg: float = 1e-4, w_stance_joint: float = 0.1, w_swing: float = 10.0,
+                 swing_kp: float = 100.0, swing_kd: float = 20.0, w_upper: float = 5.0, w_tau: float = 0.02,
+                 w_foot: float = 10.0, foot_kp: float = 200.0, foot_kd: float = 30.0, cop_margin: float = 0.015,
+                 a_com_max: float = 6.0, alpha_max: float = 30.0, w_com_h: float = 1.0,
+                 flat_gate: bool = True, flat_steps: int = 2,
+                 **tracking):
+        tracking.setdefault("mass_matrix_every", 1)  # inverse dynamics needs the current M (light bodies)
+        super().__init__(reference, character=character, walking=True, **tracking)
+        self.name = f"whole_body:{reference.name}"
+        self.params.update(omega_legs=omega_legs, omega_upper=omega_upper, omega_swing=omega_swing,
+                           wb_com_kp=com_kp, wb_com_kd=com_kd, wb_orient_kp=orient_kp, wb_orient_kd=orient_kd,
+                           mu=mu, w_dyn=w_dyn, w_contact=w_contact, w_com=w_com, w_orient=w_orient,
+                           w_joint=w_joint, contact_kv=contact_kv, force_reg=force_reg,
+                           w_stance_joint=w_stance_joint, w_swing=w_swing, swing_kp=swing_kp, swing_kd=swing_kd,
+                           w_upper=w_upper, w_tau=w_tau,
+                           w_foot=w_foot, foot_kp=foot_kp, foot_kd=foot_kd, cop_margin_wb=cop_margin,
+                           a_com_max=a_com_max, alpha_max=alpha_max,
+                           w_com_h=w_com_h, flat_gate=flat_gate, flat_steps=flat_steps)
+        leg = np.zeros(self.nd, bool)
+        for s in ("right", "left"):
+            leg[self.leg_dofs[s]] = True
+        self._is_leg = leg
+        m = mu
+        self._V = np.array([[m, 1.0, 0.0], [-m, 1.0, 0.0], [0.0, 1.0, m], [0.0, 1.0, -m]]).T  # (3, 4) cone edges
+        self._pb = None
+        self._flat_count = {}
+        h = self.rig.sole_half - self.params["cop_margin_wb"]
+        self._inset_corners = np.array([[sx * h[0], 0.0, sz * h[1]] for sx in (-1, 1) for sz in (-1, 1)])
+        sp = self.spec
+        self._foot_links = {s: [(sp.bodies[b].index, self.kin.body_index[b]) for b in self.rig.foot_bodies
+                                if b == self.rig.foot[s] or sp.parent_of(b) == self.rig.foot[s]] for s in ("right", "left")}
+
+    # ------------------------------------------------------------------------------------------
+    def _pb_maps(self, p, body):
+        """Index maps between deficit's v (6 + nd) and PyBullet's padded (flags=1) vectors."""
+        used, q_slots = [0, 1, 2, 3, 4, 5], []
+        nq = 7
+        nqd = 7
+        for j in self.spec.actuated_joints:
+            if j.kind == "spherical":
+                q_slots.append(slice(nq, nq + 4))
+                used += [nqd, nqd + 1, nqd + 2]
+                nq += 4
+                nqd += 4
+            else:
+                q_slots.append(slice(nq, nq + 1))
+                used.append(nqd)
+                nq += 1
+                nqd += 1
+        self._pb = (np.array(used), q_slots, nq)
+
+    def _bias(self, p, body, state, v) -> np.ndarray:
+        """h(q, v): gravity + Coriolis + centrifugal generalized forces (PyBullet's inverse dynamics)."""
+        used, q_slots, nq = self._pb
+        q = np.empty(nq)
+        q[0:3] = state.base_pos
+        q[3:7] = state.base_quat
+        for sl, val in zip(q_slots, state.joint_q):
+            q[sl] = val
+        qd = np.zeros(nq)
+        qd[used] = v
+        h = p.calculateInverseDynamics(body, q.tolist(), qd.tolist(), [0.0] * nq, flags=1)
+        return np.asarray(h)[used]
+
+    # ------------------------------------------------------------------------------------------
+    def desired_torques(self, p, body, io, state, t_s: float) -> np.ndarray:
+        if self._pb is None:
+            self._pb_maps(p, body)
+        ref = self._ensure_ref()
+        if getattr(self, "_sole_vel_ref", None) is not ref:
+            self._sole_vel = np.gradient(ref.soles, 1.0 / ref.hz, axis=0) if ref.n > 1 else np.zeros_like(ref.soles)
+            self._sole_vel_ref = ref
+        kin, pr, nd = self.kin, self.params, self.nd
+        nv = 6 + nd
+        i = ref.index(t_s)
+        F = kin.fk_state(state)
+        self._base_quat = np.asarray(state.base_quat, float)
+        v = state_velocity(state)
+        qd = v[6:]
+        # --- support: the clip's stance feet that are near the ground (a walk has no flight) ------
+        c_ref = ref.contacts[i]
+        ref_stance = [sd for sd, c in zip(("right", "left"), c_ref) if c]
+        # PyBullet's contact points of the last step: (side, body row, world point) on feet and toes
+        cpts = []
+        for sd in ("right", "left"):
+            for link, brow in self._foot_links[sd]:
+                for cp in p.getContactPoints(bodyA=body, linkIndexA=link):
+                    if cp[2] != body:
+                        cpts.append((sd, brow, np.asarray(cp[5], float)))
+        touching = [sd for sd in ("right", "left") if any(c[0] == sd for c in cpts)]
+        if pr["flat_gate"]:
+            # only a foot lying flat (contact points spanning an area, kept from step to step) is a
+            # rigid support in the model; a foot on an edge is left free (its light dynamics exact)
+            flat = {}
+            for sd in ("right", "left"):
+                pts = np.array([c[2] for c in cpts if c[0] == sd]).reshape(-1, 3)
+                ok = len(pts) >= 3 and np.linalg.matrix_rank(pts[:, [0, 2]] - pts[:, [0, 2]].mean(axis=0), tol=0.01) >= 2
+                flat[sd] = self._flat_count.get(sd, 0) + 1 if ok else 0
+            self._flat_count = flat
+            touching = [sd for sd in touching if flat[sd] >= pr["flat_steps"]]
+        # the contact model holds the clip's stance feet that touch the ground; when none does (a
+        # foot landing late or lifting late), the feet that touch
+        stance = [sd for sd in ref_stance if sd in touching] or touching
+        # --- joint targets: clip, swing-foot placement, flat stance soles ---------------------------
+        qr_sph = self._flat_stance_feet(F, ref.q_sph[i].copy(), stance)
+        jq = state.joint_q
+        q_sph = np.array([jq[k] for k in kin._sph_pos])
+        q_rev = np.array([jq[k] for k in kin._rev_pos], dtype=float)
+        e = np.empty(nd)
+        e[self.sph_dof_idx] = quat_to_rotvec(quat_mul(quat_conj(q_sph), qr_sph)).ravel()
+        e[self.rev_dofs] = ref.q_rev[i] - q_rev
+        qd_ref = np.empty(nd)
+        qd_ref[self.sph_dof_idx] = ref.w_sph[i].ravel()
+        qd_ref[self.rev_dofs] = ref.w_rev[i]
+        w = np.where(self._is_leg, pr["omega_legs"], pr["omega_upper"])
+        for sd in ("right", "left"):
+            if sd not in stance:
+                w[self.leg_dofs[sd]] = pr["omega_swing"]
+        qdd_j = w * w * e + 2.0 * w * (qd_ref - qd)
+        # --- COM and pelvis targets (relative to the actual support, as the tracking layer) ---------
+        Jc = F.com_jacobian()
+        c = F.com_total
+        cv = Jc @ v
+        soles = {s: F.pos[self.foot_body[s]] + F.R[self.foot_body[s]] @ self.sole_point for s in ("right", "left")}
+        sides = {"right": 0, "left": 1}
+        if len(stance) == 2:
+            sup_act = 0.5 * (soles["right"] + soles["left"])
+            sup_ref = 0.5 * (ref.soles[i, 0] + ref.soles[i, 1])
+        elif stance:
+            sup_act, sup_ref = soles[stance[0]], ref.soles[i, sides[stance[0]]]
+        else:  # both feet off the ground: no support to move the COM with
+            sup_act = sup_ref = np.zeros(3)
+        c_tgt = sup_act + (ref.com[i] - sup_ref)
+        a_com = ref.com_acc[i] + pr["wb_com_kp"] * (c_tgt - c) + pr["wb_com_kd"] * (ref.com_vel[i] - cv)
+        q_err = quat_mul(ref.root_quat[i], quat_conj(self._base_quat))
+        alpha = pr["wb_orient_kp"] * quat_to_rotvec(q_err) - pr["wb_orient_kd"] * v[3:6]
+        # bounded task accelerations: a large error asks for a bounded correction, not huge forces
+        a_com = _clip_norm(a_com - ref.com_acc[i], pr["a_com_max"]) + ref.com_acc[i]
+        alpha = _clip_norm(alpha, pr["alpha_max"])
+        # --- contact corners -------------------------------------------------------------------------
+        # contact points: the corners of each supporting sole, inset by cop_margin so the centre of
+        # pressure keeps away from the edges (a rigid flat foot; the sole-flat task below keeps it so)
+        corners, bodies = [], []
+        for sd in stance:
+            b = self.foot_body[sd]
+            pts = F.pos[b] + (self.sole_point + self._inset_corners) @ F.R[b].T
+            corners += list(pts)
+            bodies += [b] * len(pts)
+        nc = len(corners)
+        Jcs = [F.point_jacobian(b, pt) for b, pt in zip(bodies, corners)]  # (3, nv) each
+        # --- the least-squares problem: unknowns x = [qdd (nv), beta (4 nc)] ------------------------
+        M = F.mass_matrix() if (self._M is None or self._step % pr["mass_matrix_every"] == 0) else self._M
+        self._M = M
+        h = self._bias(p, body, state, v)
+        nb = 4 * nc
+        rows_q, rows_b, rhs = [], [], []
+
+        def add(Aq, Ab, r, wgt):
+            rows_q.append(wgt * Aq)
+            rows_b.append(wgt * Ab if Ab is not None else np.zeros((Aq.shape[0], nb)))
+            rhs.append(wgt * r)
+
+        # base dynamics: M_b qdd + h_b = sum_c J_c,b^T V beta_c; joint torques tau = (M qdd + h - J^T f)_j
+        # are kept small too (no internal squeeze between the feet or the corners of one foot)
+        JV = np.zeros((nv, nb))
+        for k, J in enumerate(Jcs):
+            JV[:, 4 * k:4 * k + 4] = J.T @ self._V
+        add(M[:6], -JV[:6], -h[:6], pr["w_dyn"])
+        add(M[6:], -JV[6:], -h[6:], pr["w_tau"])
+        for J in Jcs:  # contact points stay put (velocity damped to zero)
+            add(J, None, -pr["contact_kv"] * (J @ v), pr["w_contact"])
+        ax, _ = F.dof_axes()
+        for sd in stance:  # supporting soles stay flat: PyBullet keeps 1-3 contact points on a box
+            b = self.foot_body[sd]
+            Jw = ax.T.copy()
+            Jw[:, :3] = 0.0
+            Jw[:, ~kin.anc[b]] = 0.0
+            fwd = F.R[b][:, 0]
+            yaw = np.arctan2(-fwd[2], fwd[0])
+            cy, sy = np.cos(yaw), np.sin(yaw)
+            R_flat = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
+            from scipy.spatial.transform import Rotation
+
+            tilt = Rotation.from_matrix(R_flat @ F.R[b].T).as_rotvec()
+            alpha_f = pr["foot_kp"] * tilt - pr["foot_kd"] * (Jw @ v)
+            add(Jw, None, alpha_f, pr["w_foot"])
+        if stance:
+            # COM: height firmly; horizontally gently (in single support the COM falls toward the swing
+            # side whatever the ankle does; the next step catches it)
+            wc = np.array([pr["w_com_h"], pr["w_com"], pr["w_com_h"]])
+            rows_q.append(wc[:, None] * Jc)
+            rows_b.append(np.zeros((3, nb)))
+            rhs.append(wc * a_com)
+            # swing feet: sole where the clip has it relative to the COM, stepping farther when the
+            # COM runs ahead of / faster than the clip relative to the stance foot (SIMBICON, Raibert)
+            st0 = stance[0]
+            d_err = (c - soles[st0]) - (ref.com[i] - ref.soles[i, sides[st0]])
+            v_err = cv - ref.com_vel[i]
+            place = pr["swing_cd"] * d_err + pr["swing_cv"] * v_err
+            place[1] = 0.0
+            for sw in ("right", "left"):
+                if sw in stance or c_ref[sides[sw]]:
+                    continue
+                si = sides[sw]
+                fb = self.foot_body[sw]
+                Js = F.point_jacobian(fb, soles[sw])
+                p_des = c + (ref.soles[i, si] - ref.com[i]) + place
+                p_des[1] = ref.soles[i, si][1]
+                v_des = cv + (self._sole_vel[i, si] - ref.com_vel[i])
+                v_des[1] = self._sole_vel[i, si][1]
+                a_sw = pr["swing_kp"] * (p_des - soles[sw]) + pr["swing_kd"] * (v_des - Js @ v)
+                add(Js, None, a_sw, pr["w_swing"])
+            Ao = np.zeros((3, nv))
+            Ao[:, 3:6] = np.eye(3)
+            add(Ao, None, alpha, pr["w_orient"])
+        Aj = np.zeros((nd, nv))
+        Aj[:, 6:] = np.eye(nd)
+        wj = np.where(self._is_leg, pr["w_joint"], pr["w_upper"])
+        for sd in stance:  # a supporting leg serves the COM and pelvis tasks first
+            wj[self.leg_dofs[sd]] *= pr["w_stance_joint"]
+        rows_q.append(wj[:, None] * Aj)
+        rows_b.append(np.zeros((nd, nb)))
+        rhs.append(wj * qdd_j)
+        Aq = np.vstack(rows_q)
+        Abeta = np.vstack(rows_b)
+        b = np.concatenate(rhs)
+        if nb:
+            # eliminate qdd: x = Aq^+ (b - Abeta beta); beta >= 0 by NNLS on the projected residual
+            Q, _ = np.linalg.qr(Aq)
+            P_A = Abeta - Q @ (Q.T @ Abeta)
+            P_b = b - Q @ (Q.T @ b)
+            reg = np.sqrt(pr["force_reg"])
+            beta, _ = nnls(np.vstack([P_A, reg * np.eye(nb)]), np.concatenate([P_b, np.zeros(nb)]), maxiter=50 * nb)
+        else:
+            beta = np.zeros(0)
+        qdd = np.linalg.lstsq(Aq, b - Abeta @ beta, rcond=None)[0]
+        gen = M @ qdd + h
+        for k, J in enumerate(Jcs):
+            gen -= J.T @ (self._V @ beta[4 * k:4 * k + 4])
+        self._step += 1
+        forces = [self._V @ beta[4 * k:4 * k + 4] for k in range(nc)]
+        self.last = dict(stance=stance, contact_forces=forces, base_residual=float(np.linalg.norm(gen[:6])),
+                         com=c, com_tgt=c_tgt, qdd=qdd, beta=beta, a_com=a_com, alpha=alpha, qdd_j=qdd_j)
+        return gen[6:]
