@@ -368,3 +368,124 @@ def test_path_errors(tmp_path):
         load_character(f"mass:{tmp_path / 'nope'}")
     with pytest.raises(FileNotFoundError, match="human.xml not found"):
         build_mass_model(str(tmp_path))
+
+
+# ------------------------------------------------------------------------ clips, rig, controllers
+
+
+@needs_ref
+def test_pybullet_joint_frames_match_our_kinematics(mass):
+    """Regression (URDF v4): PyBullet expresses a spherical joint's rotation in the child's inertial
+    frame, so a rotated inertial frame made our FK disagree with PyBullet's links by 6 cm at the knee."""
+    import pybullet
+    from pybullet_utils.bullet_client import BulletClient
+
+    from deficit.control.kinematics import Kinematics
+    from deficit.model.state import StateIO
+    from deficit.motion.mass_clips import load_mass_motion
+
+    ref = load_mass_motion(mass.source, "walk", cover_s=1.0)
+    p = BulletClient(pybullet.DIRECT)
+    try:
+        body = mass.load(p)
+        io = StateIO(p, body, mass.spec)
+        kin = Kinematics(mass.spec)
+        worst = 0.0
+        for f in (0, 40, 90):
+            io.reset(ref.root_pos[f], ref.root_quat[f], [ref.joint_q[j.name][f] for j in mass.spec.actuated_joints])
+            F = kin.fk_state(io.read())
+            for j in mass.spec.joints:
+                ls = p.getLinkState(body, j.index, computeForwardKinematics=1)
+                worst = max(worst, float(np.linalg.norm(np.array(ls[4]) - F.pos[j.index + 1])),
+                            float(np.linalg.norm(np.array(ls[0]) - F.com[j.index + 1])))
+        assert worst < 1e-6, worst
+    finally:
+        p.disconnect()
+
+
+@needs_ref
+def test_mass_walk_clip(mass):
+    """`--motion walk` on the MASS model is its own walk.bvh: a cycle repeated, grounded, flat stance feet."""
+    from deficit.control.kinematics import Kinematics
+    from deficit.control.rig import rig_for
+    from deficit.motion.mass_clips import _sole_points, is_walking_clip, load_mass_motion
+
+    one = load_mass_motion(mass.source, "walk", cover_s=1.0)
+    assert one.num_frames == 132 and abs(one.fps - 120.0) < 1e-3
+    assert one.loop and abs(one.cycle_s - 131 / 120.0) < 1e-3
+    travel = one.root_pos[-1, 0] - one.root_pos[0, 0]
+    assert 1.2 < travel / one.cycle_s < 1.3  # MASS's walk: ~1.24 m/s along +X
+    assert is_walking_clip(one)
+    c = np.asarray(one.contacts, bool)
+    assert c.any(axis=1).all() and (c.all(axis=1)).sum() >= 10  # always a foot down, double support
+    rig = rig_for(mass)
+    pts = _sole_points(Kinematics(mass.spec), rig, one)
+    for si, s in enumerate(("right", "left")):
+        h = pts[s][:, :, 1]
+        spread = (h.max(axis=1) - h.min(axis=1))[c[:, si]]
+        assert np.median(spread) < 1e-6  # flattened while on the ground
+        assert abs(np.median(h.min(axis=1)[c[:, si]])) < 0.01  # and on it
+    long = load_mass_motion(mass.source, "walk")  # default: repeated to cover a 20 s episode
+    assert long.duration_s >= 20.0 and long.loop
+
+
+@needs_ref
+def test_mass_rig_and_fall_bodies(mass):
+    from deficit.control.rig import rig_for
+
+    rig = rig_for(mass)
+    assert rig.foot == {"right": "TalusR", "left": "TalusL"}
+    assert set(rig.foot_bodies) == {"TalusR", "FootThumbR", "FootPinkyR", "TalusL", "FootThumbL", "FootPinkyL"}
+    assert 0.08 < rig.sole_half[0] < 0.1 and 0.03 < rig.sole_half[1] < 0.045  # talus + toes, talus width
+    assert rig.sole_point[1] < -0.06  # the sole lies below the ankle
+    assert "TibiaR" not in rig.fall_bodies and "HandL" in rig.fall_bodies and "TalusR" not in rig.fall_bodies
+    assert abs(rig.gain_scale - 61.4 / 45.0) < 0.01
+
+
+@needs_ref
+def test_mass_motion_names_and_policy_kind(mass):
+    from deficit.control.policy import default_policy, motion_source
+    from deficit.motion.mass_clips import MassMotionError
+
+    mid, path = motion_source("walk", mass)
+    assert mid == "walk" and Path(path) == REF / "motion" / "walk.bvh"
+    with pytest.raises(MassMotionError, match="balance.*clips are .*walk"):
+        motion_source("balance", mass)
+    pol = default_policy("walk", mass)
+    assert type(pol.layer).__name__ == "WholeBodyLayer" and pol.loop and abs(pol.cycle_s - 131 / 120.0) < 1e-3
+    assert type(default_policy("kick", mass).layer).__name__ == "TrackingLayer"
+
+
+@needs_ref
+def test_mass_sweep_runs_end_to_end(mass, tmp_path):
+    """`deficit sweep --model mass:PATH --motion walk --group gluteus_medius` plumbing (short episodes)."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "sweep"
+    r = subprocess.run([sys.executable, "-c", "from deficit.cli import main; main()", "sweep", "--model", f"mass:{REF}", "--motion", "walk",
+                        "--group", "gluteus_medius", "--seeds", "1", "--duration", "0.25", "--workers", "1",
+                        "--out", str(out), "--json"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    import pandas as pd
+
+    df = pd.read_parquet(out / "episodes.parquet")
+    assert sorted(df["level"]) == [0.2, 0.4, 0.6, 0.8, 1.0]
+    assert set(df["muscles"].iloc[0].split(";")) == set(mass.resolve("gluteus_medius"))  # MASS's 8 units
+    assert not df["fall_reason"].astype(str).str.startswith("error").any(), df["fall_reason"].tolist()
+    man = json.loads((out / "manifest.json").read_text())
+    assert str(REF / "motion" / "walk.bvh") in man["files"]["clips"]
+    assert str(REF / "human.xml") in man["files"]["model"]
+
+
+@needs_ref
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 7: no controller walks the MASS skeleton through its muscles yet "
+                                       "(see README, 'The Lee 2019 model'); strict, so a fix is noticed")
+def test_mass_walk_clip_runs_at_full_strength(mass):
+    from deficit.results import EpisodeConfig
+    from deficit.sim import run_episode
+
+    res = run_episode(EpisodeConfig(model=f"mass:{REF}", motion="walk", seed=0, duration_s=131 / 120.0), traces=False)
+    assert res.survived, res.fall_reason

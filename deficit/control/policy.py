@@ -100,12 +100,14 @@ def make_layer(kind: str, motion: str, config: dict, character: Character | None
         from .deepmimic import DeepMimicWalkLayer
 
         return DeepMimicWalkLayer(**config)
-    if kind == "tracking":
+    if kind in ("tracking", "whole_body"):
         from .tracking import TrackingLayer
+        from .wholebody import WholeBodyLayer
 
+        cls = TrackingLayer if kind == "tracking" else WholeBodyLayer
         mass = _mass_model(character) is not None
-        return TrackingLayer(load_reference(motion, character), character=character if mass else None, **config)
-    raise PolicyError(f"unknown trajectory layer kind {kind!r} (expected deepmimic_walk or tracking)")
+        return cls(load_reference(motion, character), character=character if mass else None, **config)
+    raise PolicyError(f"unknown trajectory layer kind {kind!r} (expected deepmimic_walk, tracking or whole_body)")
 
 
 def make_coordinator(kind: str, character: Character, config: dict, state_dict=None):
@@ -123,10 +125,16 @@ def make_coordinator(kind: str, character: Character, config: dict, state_dict=N
 
 
 def default_policy(motion: str, character: Character, coordinator: str | None = None) -> Policy:
-    """The built-in policy of a motion: DeepMimic walk layer (humanoid walk), or the tracking layer
-    (every other clip, and every clip of an imported MASS model)."""
+    """The built-in policy of a motion: the DeepMimic walk layer (the humanoid's walk), the whole-body
+    inverse-dynamics layer (walking clips of an imported MASS model: the tracking layer cannot hold a
+    stance leg between two ball joints), or the tracking layer (every other clip)."""
     mid, src = motion_source(motion, character)
-    kind = "deepmimic_walk" if mid == "walk" and _mass_model(character) is None else "tracking"
+    if _mass_model(character) is None:
+        kind = "deepmimic_walk" if mid == "walk" else "tracking"
+    else:
+        from ..motion.mass_clips import is_walking_clip
+
+        kind = "whole_body" if is_walking_clip(load_reference(motion, character)) else "tracking"
     # walk: mass matrix and bias forces of the stable PD every 2nd step (120 Hz): measured torque-only
     # 10/10 seeds walk 20 s, straighter paths than every step, ~15% faster
     cfg = {"mass_matrix_every": 2, "bias_every": 2} if kind == "deepmimic_walk" else {}

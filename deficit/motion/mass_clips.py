@@ -37,6 +37,12 @@ class MassMotionError(ValueError):
     pass
 
 
+def is_walking_clip(traj: ReferenceTrajectory) -> bool:
+    """A cyclic clip in which some foot is always on the ground (walk; not run, not jumps)."""
+    c = traj.contacts
+    return bool(traj.loop) and c is not None and bool(np.asarray(c, bool).any(axis=1).all())
+
+
 def mass_motion_dir(model) -> Path:
     return Path(model.skeleton_path).parent / "motion"
 
@@ -108,13 +114,26 @@ def _flatten_stance_feet(traj: ReferenceTrajectory, kin, rig) -> None:
             q[f] = quat_slerp(q[f], q_flat, float(w[f]))
 
 
+_CACHE: dict = {}
+
+
 def load_mass_motion(model, name_or_path, fps: float | None = None, cover_s: float = DEFAULT_COVER_S) -> ReferenceTrajectory:
+    """The clip as a ReferenceTrajectory on the model's joints (cached per file, model and options;
+    controllers do not modify it)."""
+    path = resolve_mass_motion(model, name_or_path)
+    key = (str(path.resolve()), path.stat().st_mtime_ns, model.sha256, fps, cover_s)
+    if key not in _CACHE:
+        _CACHE.clear()  # one clip at a time is what an episode needs
+        _CACHE[key] = _load_mass_motion(model, path, fps, cover_s)
+    return _CACHE[key]
+
+
+def _load_mass_motion(model, path: Path, fps, cover_s) -> ReferenceTrajectory:
     from deficit.control.kinematics import Kinematics
     from deficit.control.rig import mass_rig
 
     from .retarget import detect_contacts
 
-    path = resolve_mass_motion(model, name_or_path)
     bvh = read_bvh(path)
     if bvh.num_frames < 2:
         raise BVHError(str(path), None, f"the clip has {bvh.num_frames} frame(s); expected 2 or more")
