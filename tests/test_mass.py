@@ -408,14 +408,13 @@ def test_mass_walk_clip(mass):
     """`--motion walk` on the MASS model is its own walk.bvh: a cycle repeated, grounded, flat stance feet."""
     from deficit.control.kinematics import Kinematics
     from deficit.control.rig import rig_for
-    from deficit.motion.mass_clips import _sole_points, is_walking_clip, load_mass_motion
+    from deficit.motion.mass_clips import _sole_points, load_mass_motion
 
     one = load_mass_motion(mass.source, "walk", cover_s=1.0)
     assert one.num_frames == 132 and abs(one.fps - 120.0) < 1e-3
     assert one.loop and abs(one.cycle_s - 131 / 120.0) < 1e-3
     travel = one.root_pos[-1, 0] - one.root_pos[0, 0]
     assert 1.2 < travel / one.cycle_s < 1.3  # MASS's walk: ~1.24 m/s along +X
-    assert is_walking_clip(one)
     c = np.asarray(one.contacts, bool)
     assert c.any(axis=1).all() and (c.all(axis=1)).sum() >= 10  # always a foot down, double support
     rig = rig_for(mass)
@@ -452,8 +451,11 @@ def test_mass_motion_names_and_policy_kind(mass):
     with pytest.raises(MassMotionError, match="balance.*clips are .*walk"):
         motion_source("balance", mass)
     pol = default_policy("walk", mass)
-    assert type(pol.layer).__name__ == "WholeBodyLayer" and pol.loop and abs(pol.cycle_s - 131 / 120.0) < 1e-3
-    assert type(default_policy("kick", mass).layer).__name__ == "TrackingLayer"
+    assert type(pol.layer).__name__ == "TrackingLayer" and pol.loop and abs(pol.cycle_s - 131 / 120.0) < 1e-3
+    assert type(default_policy("walk", mass, layer="whole_body").layer).__name__ == "WholeBodyLayer"
+    assert not default_policy("kick", mass).loop
+    with pytest.raises(ValueError, match="unknown trajectory layer 'wholebody'"):
+        default_policy("walk", mass, layer="wholebody")
 
 
 @needs_ref
@@ -480,12 +482,12 @@ def test_mass_sweep_runs_end_to_end(mass, tmp_path):
 
 
 @needs_ref
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 7: no controller walks the MASS skeleton through its muscles yet "
-                                       "(see README, 'The Lee 2019 model'); strict, so a fix is noticed")
 def test_mass_walk_clip_runs_at_full_strength(mass):
+    """The walk clip (one 1.09 s gait cycle) through MASS's 284 muscles at 100 % (tracking layer + static
+    optimization, no other actuation). Seed 0 walks 1.6 s; the walk does not last: README."""
     from deficit.results import EpisodeConfig
     from deficit.sim import run_episode
 
     res = run_episode(EpisodeConfig(model=f"mass:{REF}", motion="walk", seed=0, duration_s=131 / 120.0), traces=False)
-    assert res.survived, res.fall_reason
+    assert res.survived and res.survived_frames == res.clip_frames == 32, (res.fall_reason, res.survived_frames)
+    assert res.torque_shortfall < 0.5  # the muscles realize the desired torques (RMS relative error)

@@ -46,6 +46,8 @@ def run(
     duration: float = typer.Option(None, "--duration", help="Simulated seconds (default: walk 20 s, others clip + 1 s)."),
     model: str = typer.Option("humanoid", "--model"),
     coordinator: str = typer.Option(None, "--coordinator", help="network | static_optimization (default: the policy's)."),
+    layer: str = typer.Option(None, "--layer", help="Trajectory layer without --policy: deepmimic_walk | tracking | "
+                                                    "whole_body (default: the motion's)."),
     render: str = typer.Option(None, "--render", help="Also write an animated GIF of the episode."),
     json_out: bool = typer.Option(False, "--json", help="Print JSON."),
 ):
@@ -61,6 +63,8 @@ def run(
         ch = load_character(model)
         st = parse_strength(strength, ch)
         opts = {"coordinator": coordinator} if coordinator else {}
+        if layer:
+            opts["layer"] = layer
         cfg = EpisodeConfig(motion=motion, model=model, policy=policy, strength=st, seed=seed, duration_s=duration,
                             target=",".join(s.split("=")[0] for s in (strength or [])), options=opts)
         res = run_episode(cfg, traces=True)

@@ -124,17 +124,19 @@ def make_coordinator(kind: str, character: Character, config: dict, state_dict=N
     raise PolicyError(f"unknown coordinator kind {kind!r} (expected network or static_optimization)")
 
 
-def default_policy(motion: str, character: Character, coordinator: str | None = None) -> Policy:
-    """The built-in policy of a motion: the DeepMimic walk layer (the humanoid's walk), the whole-body
-    inverse-dynamics layer (walking clips of an imported MASS model: the tracking layer cannot hold a
-    stance leg between two ball joints), or the tracking layer (every other clip)."""
-    mid, src = motion_source(motion, character)
-    if _mass_model(character) is None:
-        kind = "deepmimic_walk" if mid == "walk" else "tracking"
-    else:
-        from ..motion.mass_clips import is_walking_clip
+LAYER_KINDS = ("deepmimic_walk", "tracking", "whole_body")
 
-        kind = "whole_body" if is_walking_clip(load_reference(motion, character)) else "tracking"
+
+def default_policy(motion: str, character: Character, coordinator: str | None = None,
+                   layer: str | None = None) -> Policy:
+    """The built-in policy of a motion: the DeepMimic walk layer for the humanoid's walk, the tracking
+    layer for every other clip (and every clip of an imported MASS model); `layer` picks another kind
+    (e.g. "whole_body", the inverse-dynamics walking layer: longer MASS walks torque-only, shorter
+    through MASS's muscles, README "The Lee 2019 model")."""
+    mid, src = motion_source(motion, character)
+    kind = layer or ("deepmimic_walk" if mid == "walk" and _mass_model(character) is None else "tracking")
+    if kind not in LAYER_KINDS:
+        raise PolicyError(f"unknown trajectory layer {kind!r}; valid: {', '.join(LAYER_KINDS)}")
     # walk: mass matrix and bias forces of the stable PD every 2nd step (120 Hz): measured torque-only
     # 10/10 seeds walk 20 s, straighter paths than every step, ~15% faster
     cfg = {"mass_matrix_every": 2, "bias_every": 2} if kind == "deepmimic_walk" else {}
@@ -217,13 +219,15 @@ def builtin_policy_path(motion: str) -> Path:
 def load_policy(path: str | None, motion: str, character: Character, options: dict | None = None) -> Policy:
     """The policy for an episode: `path`, else the motion's shipped checkpoint, else the default."""
     options = options or {}
+    if path is None and options.get("layer"):
+        return default_policy(motion, character, options.get("coordinator"), options.get("layer"))
     if path is None:
         mid, _ = motion_source(motion, character)
         cand = builtin_policy_path(mid)
         if _mass_model(character) is None and mid in BUILTIN_MOTIONS and cand.exists():
             path = str(cand)
         else:
-            return default_policy(motion, character, options.get("coordinator"))
+            return default_policy(motion, character, options.get("coordinator"), options.get("layer"))
     ck = read_checkpoint(path)
     chc = ck["character"]
     if chc["id"] != character.name or chc["muscle_sha256"] != character.muscles.sha256:

@@ -1,32 +1,32 @@
-"""Whole-body inverse-dynamics walking layer: desired joint torques from tracking accelerations,
-with the ground's contact forces as unknowns (Sentis & Khatib 2005; Mistry et al. 2010; the
-"task-space inverse dynamics" family), for walking clips on any character with a rig.
+"""Whole-body inverse-dynamics walking layer (an option: `--layer whole_body`): desired joint torques
+from tracking accelerations with the ground's contact forces as unknowns (Sentis & Khatib 2005;
+Mistry et al. 2010; the "task-space inverse dynamics" family), for walking clips on any character.
 
 Every 240 Hz step it solves one least-squares problem for the generalized acceleration qdd and
 the contact forces, then takes the joint torques from the equations of motion:
 
     minimise   |W_dyn (M_b qdd + h_b - J_b^T f)|^2          floating base: no actuation (6 rows)
-             + |W_c (J_c qdd + k_v J_c v)|^2                 stance-foot corners do not move
-             + |W_com (J_com qdd - a_com*)|^2                COM: clip's acceleration + PD to target
+             + |W_c (J_c qdd + k_v J_c v)|^2                 stance-sole corners do not move
+             + |W_com (sum f / m + g - a_com*)|^2            COM (Newton: exact, no Jdot v term missing)
              + |W_o (alpha_pelvis - alpha*)|^2               pelvis orientation (pitch, roll, heading)
+             + |W_cop (moment of f about the sole centre)|^2 centre of pressure kept off the sole edges
              + |W_j (qdd_j - qdd_j*)|^2                      every joint: PD toward the clip
-             + eps |beta|^2
-    over qdd (free) and beta >= 0, with f = V beta at each sole corner, V the 4 edges of a
-    linearised friction cone (mu), so every corner force pushes and stays inside the cone and
-    the centre of pressure stays on the sole;
-    tau = (M qdd + h - J_c^T f)[joints].
+             + |W_limit (qdd_j - PD back inside the limit)|^2 hinges kept 0.15 rad inside their stops
+             + |W_tau tau|^2 + eps |beta|^2
+    over qdd (free) and beta >= 0, with f = V beta at each inset sole corner, V the 4 edges of a
+    linearised friction cone (mu); tau = (M qdd + h - J_c^T f)[joints].
 
 M is deficit's own mass matrix (matches PyBullet's calculateMassMatrix to 7e-4 relative);
 h (gravity, Coriolis, centrifugal) is PyBullet's calculateInverseDynamics at zero acceleration.
-qdd is eliminated in closed form, leaving a non-negative least-squares problem in beta
-(scipy.optimize.nnls, 4 corners x 4 cone edges per stance foot).
+qdd is eliminated in closed form, leaving a non-negative least-squares problem in beta. Only a foot
+lying flat (PyBullet's contact points on it spanning an area) is a rigid support in the model; when a
+foot touches but none lies flat the step takes the tracking layer's stable-PD torques.
 
 Why: with a stance leg between two ball joints (MASS's hip and ankle), the stable-PD tracking
-layer sees a free-floating light leg spinning about the hip-ankle line; its long-axis torques
-are filtered to a few %, and the pelvis twisted about the planted foot (measured on MASS's walk:
-160 degrees in 0.4 s). Here the stance foot is held by the contact model, so the same torques
-hold the pelvis through the leg. The swing foot is placed by SIMBICON feedback on the swing hip
-target (TrackingLayer._swing_targets) and stance ankles keep the sole flat.
+layer's free-floating filter keeps a few % of the leg's long-axis torques and the pelvis can twist
+about the planted foot. Measured on MASS's walk (README "The Lee 2019 model"): torque-only this layer
+walks 2.1-3.5 s (seeds 0-4; the tracking layer 0.6-1.4 s), but through MASS's muscles only 0.5-1.2 s
+(the tracking layer 1.0-2.3 s), so the tracking layer stays the default.
 """
 from __future__ import annotations
 
@@ -55,7 +55,10 @@ class WholeBodyLayer(TrackingLayer):
                  swing_kp: float = 100.0, swing_kd: float = 20.0, w_upper: float = 5.0, w_tau: float = 0.02,
                  w_foot: float = 10.0, foot_kp: float = 200.0, foot_kd: float = 30.0, cop_margin: float = 0.015,
                  a_com_max: float = 6.0, alpha_max: float = 30.0, w_com_h: float = 1.0,
-                 flat_gate: bool = True, flat_steps: int = 2,
+                 flat_gate: bool = True, flat_steps: int = 2, com_newton: bool = True,
+                 limit_margin: float | None = 0.15, w_limit: float = 30.0, limit_kp: float = 400.0,
+                 limit_kd: float = 40.0, w_cop: float = 1.0, w_cop_pitch: float = 0.1, w_cop_yaw: float = 0.0,
+                 tau_max=None, fallback_tracking: bool = True,
                  **tracking):
         tracking.setdefault("mass_matrix_every", 1)  # inverse dynamics needs the current M (light bodies)
         super().__init__(reference, character=character, walking=True, **tracking)
@@ -68,7 +71,10 @@ class WholeBodyLayer(TrackingLayer):
                            w_upper=w_upper, w_tau=w_tau,
                            w_foot=w_foot, foot_kp=foot_kp, foot_kd=foot_kd, cop_margin_wb=cop_margin,
                            a_com_max=a_com_max, alpha_max=alpha_max,
-                           w_com_h=w_com_h, flat_gate=flat_gate, flat_steps=flat_steps)
+                           w_com_h=w_com_h, flat_gate=flat_gate, flat_steps=flat_steps,
+                           com_newton=com_newton, limit_margin=limit_margin, w_limit=w_limit, limit_kp=limit_kp,
+                           limit_kd=limit_kd, w_cop=w_cop, w_cop_pitch=w_cop_pitch, w_cop_yaw=w_cop_yaw,
+                           tau_max=tau_max, fallback_tracking=fallback_tracking)
         leg = np.zeros(self.nd, bool)
         for s in ("right", "left"):
             leg[self.leg_dofs[s]] = True
@@ -101,6 +107,14 @@ class WholeBodyLayer(TrackingLayer):
                 nq += 1
                 nqd += 1
         self._pb = (np.array(used), q_slots, nq)
+        # revolute joints' limits as PyBullet enforces them (a limit's force is not in the model)
+        lim = []
+        for j in self.spec.actuated_joints:
+            if j.kind != "spherical":
+                info = p.getJointInfo(body, j.index)
+                lo, hi = float(info[8]), float(info[9])
+                lim.append((lo, hi) if hi > lo else (-np.inf, np.inf))
+        self._rev_lim = np.array(lim, float).reshape(-1, 2)
 
     def _bias(self, p, body, state, v) -> np.ndarray:
         """h(q, v): gravity + Coriolis + centrifugal generalized forces (PyBullet's inverse dynamics)."""
@@ -141,6 +155,7 @@ class WholeBodyLayer(TrackingLayer):
                     if cp[2] != body:
                         cpts.append((sd, brow, np.asarray(cp[5], float)))
         touching = [sd for sd in ("right", "left") if any(c[0] == sd for c in cpts)]
+        touching_any = list(touching)
         if pr["flat_gate"]:
             # only a foot lying flat (contact points spanning an area, kept from step to step) is a
             # rigid support in the model; a foot on an edge is left free (its light dynamics exact)
@@ -154,6 +169,11 @@ class WholeBodyLayer(TrackingLayer):
         # the contact model holds the clip's stance feet that touch the ground; when none does (a
         # foot landing late or lifting late), the feet that touch
         stance = [sd for sd in ref_stance if sd in touching] or touching
+        if not stance and touching_any and pr["fallback_tracking"]:
+            # a foot is on the ground but none lies flat: the model has no support it can trust, so this
+            # step takes the tracking layer's stable-PD torques (the free-floating inverse dynamics
+            # asked for thousands of N·m there and the muscles could not follow)
+            return TrackingLayer.desired_torques(self, p, body, io, state, t_s)
         # --- joint targets: clip, swing-foot placement, flat stance soles ---------------------------
         qr_sph = self._flat_stance_feet(F, ref.q_sph[i].copy(), stance)
         jq = state.joint_q
@@ -161,7 +181,13 @@ class WholeBodyLayer(TrackingLayer):
         q_rev = np.array([jq[k] for k in kin._rev_pos], dtype=float)
         e = np.empty(nd)
         e[self.sph_dof_idx] = quat_to_rotvec(quat_mul(quat_conj(q_sph), qr_sph)).ravel()
-        e[self.rev_dofs] = ref.q_rev[i] - q_rev
+        q_rev_ref = ref.q_rev[i]
+        if pr["limit_margin"] is not None:
+            # revolute targets kept inside the joint limits: MASS's clip hyperextends the knee (+0.1 rad)
+            # past the URDF stop (0), so a stance knee sat on its limit, whose force the model lacks
+            m_ = pr["limit_margin"]
+            q_rev_ref = np.clip(q_rev_ref, self._rev_lim[:, 0] + m_, self._rev_lim[:, 1] - m_)
+        e[self.rev_dofs] = q_rev_ref - q_rev
         qd_ref = np.empty(nd)
         qd_ref[self.sph_dof_idx] = ref.w_sph[i].ravel()
         qd_ref[self.rev_dofs] = ref.w_rev[i]
@@ -202,6 +228,7 @@ class WholeBodyLayer(TrackingLayer):
         nc = len(corners)
         Jcs = [F.point_jacobian(b, pt) for b, pt in zip(bodies, corners)]  # (3, nv) each
         # --- the least-squares problem: unknowns x = [qdd (nv), beta (4 nc)] ------------------------
+        m_tot = float(np.sum(kin.mass))
         M = F.mass_matrix() if (self._M is None or self._step % pr["mass_matrix_every"] == 0) else self._M
         self._M = M
         h = self._bias(p, body, state, v)
@@ -219,6 +246,21 @@ class WholeBodyLayer(TrackingLayer):
         for k, J in enumerate(Jcs):
             JV[:, 4 * k:4 * k + 4] = J.T @ self._V
         add(M[:6], -JV[:6], -h[:6], pr["w_dyn"])
+        if pr["w_cop"] or pr["w_cop_pitch"] or pr["w_cop_yaw"]:
+            # centre of pressure near the sole's centre, laterally above all: PyBullet's box contact
+            # often carries a foot on 1-2 points, so a moment planned at the sole's edge is not there
+            # to be had and the foot rolls (pitch is left freer for push-off)
+            wcop = np.array([pr["w_cop"], pr["w_cop_yaw"], pr["w_cop_pitch"]])
+            for s_i, sd in enumerate(stance):
+                sole_c = soles[sd]
+                Am = np.zeros((3, nb))
+                for k in range(4 * s_i, 4 * s_i + 4):
+                    r = corners[k] - sole_c
+                    rx = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+                    Am[:, 4 * k:4 * k + 4] = rx @ self._V
+                rows_q.append(np.zeros((3, nv)))
+                rows_b.append(wcop[:, None] * Am)
+                rhs.append(np.zeros(3))
         add(M[6:], -JV[6:], -h[6:], pr["w_tau"])
         for J in Jcs:  # contact points stay put (velocity damped to zero)
             add(J, None, -pr["contact_kv"] * (J @ v), pr["w_contact"])
@@ -241,9 +283,19 @@ class WholeBodyLayer(TrackingLayer):
             # COM: height firmly; horizontally gently (in single support the COM falls toward the swing
             # side whatever the ankle does; the next step catches it)
             wc = np.array([pr["w_com_h"], pr["w_com"], pr["w_com_h"]])
-            rows_q.append(wc[:, None] * Jc)
-            rows_b.append(np.zeros((3, nb)))
-            rhs.append(wc * a_com)
+            if pr["com_newton"]:
+                # exactly: m c'' = sum f + m g (J_com qdd alone misses the Jdot v term, several m/s^2
+                # when the limbs swing fast)
+                Fsum = np.zeros((3, nb))
+                for k in range(nc):
+                    Fsum[:, 4 * k:4 * k + 4] = self._V
+                rows_q.append(np.zeros((3, nv)))
+                rows_b.append(wc[:, None] * Fsum / m_tot)
+                rhs.append(wc * (a_com - np.array([0.0, -9.81, 0.0])))
+            else:
+                rows_q.append(wc[:, None] * Jc)
+                rows_b.append(np.zeros((3, nb)))
+                rhs.append(wc * a_com)
             # swing feet: sole where the clip has it relative to the COM, stepping farther when the
             # COM runs ahead of / faster than the clip relative to the stance foot (SIMBICON, Raibert)
             st0 = stance[0]
@@ -274,6 +326,20 @@ class WholeBodyLayer(TrackingLayer):
         rows_q.append(wj[:, None] * Aj)
         rows_b.append(np.zeros((nd, nb)))
         rhs.append(wj * qdd_j)
+        if pr["limit_margin"] is not None and pr["w_limit"]:
+            # a revolute joint inside its margin is pushed back firmly
+            m_ = pr["limit_margin"]
+            lo_, hi_ = self._rev_lim[:, 0] + m_, self._rev_lim[:, 1] - m_
+            qdr = qd[self.rev_dofs]
+            for k_, dof in enumerate(self.rev_dofs):
+                tgt = hi_[k_] if q_rev[k_] > hi_[k_] else (lo_[k_] if q_rev[k_] < lo_[k_] else None)
+                if tgt is None:
+                    continue
+                row = np.zeros((1, nv))
+                row[0, 6 + dof] = pr["w_limit"]
+                rows_q.append(row)
+                rows_b.append(np.zeros((1, nb)))
+                rhs.append(np.array([pr["w_limit"] * (pr["limit_kp"] * (tgt - q_rev[k_]) - pr["limit_kd"] * qdr[k_])]))
         Aq = np.vstack(rows_q)
         Abeta = np.vstack(rows_b)
         b = np.concatenate(rhs)
@@ -294,4 +360,19 @@ class WholeBodyLayer(TrackingLayer):
         forces = [self._V @ beta[4 * k:4 * k + 4] for k in range(nc)]
         self.last = dict(stance=stance, contact_forces=forces, base_residual=float(np.linalg.norm(gen[:6])),
                          com=c, com_tgt=c_tgt, qdd=qdd, beta=beta, a_com=a_com, alpha=alpha, qdd_j=qdd_j)
-        return gen[6:]
+        tau = gen[6:]
+        if pr["tau_max"] is not None:  # actuator bounds: a number, or {joint-name part: N m}
+            tau = np.clip(tau, -self._tau_lim_vec(), self._tau_lim_vec())
+        return tau
+
+    def _tau_lim_vec(self) -> np.ndarray:
+        if getattr(self, "_tau_lim", None) is None:
+            tm = self.params["tau_max"]
+            tm = tm if isinstance(tm, dict) else {"": float(tm)}
+            lim = np.full(self.nd, np.inf)
+            for k, d in enumerate(self.spec.dof_names):
+                keys = [key for key in tm if key in d]
+                if keys:
+                    lim[k] = float(tm[max(keys, key=len)])  # the most specific name part
+            self._tau_lim = lim
+        return self._tau_lim

@@ -37,12 +37,6 @@ class MassMotionError(ValueError):
     pass
 
 
-def is_walking_clip(traj: ReferenceTrajectory) -> bool:
-    """A cyclic clip in which some foot is always on the ground (walk; not run, not jumps)."""
-    c = traj.contacts
-    return bool(traj.loop) and c is not None and bool(np.asarray(c, bool).any(axis=1).all())
-
-
 def mass_motion_dir(model) -> Path:
     return Path(model.skeleton_path).parent / "motion"
 
