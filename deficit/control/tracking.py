@@ -434,14 +434,8 @@ class TrackingLayer:
         Jc = F.com_jacobian()
         c = F.com_total
         cv = Jc @ v
-        soles = {s: F.pos[self.foot_body[s]] + F.R[self.foot_body[s]] @ self.sole_point for s in ("right", "left")}
-        sides = {"right": 0, "left": 1}
         # COM target relative to the actual supporting feet
-        if len(stance) == 2:
-            sup_act = 0.5 * (soles["right"] + soles["left"])
-            sup_ref = 0.5 * (ref.soles[i, 0] + ref.soles[i, 1])
-        else:
-            sup_act, sup_ref = soles[stance[0]], ref.soles[i, sides[stance[0]]]
+        soles, sup_act, sup_ref = self._support(F, ref, i, stance)
         c_tgt = c.copy()
         c_tgt[[0, 2]] = sup_act[[0, 2]] + (ref.com[i] - sup_ref)[[0, 2]]
         a = np.zeros(3)
@@ -514,6 +508,17 @@ class TrackingLayer:
             tau[dofs] += t_leg
         self.last = dict(cop=cop_c, F=Fc, shares=shares, com=c, com_tgt=c_tgt, dcop=dcop, L=getattr(self, "_L", None))
         return tau
+
+    def _support(self, F, ref, i, stance):
+        """({side: sole centre}, actual support point, the clip's support point) for the stance feet:
+        the sole of the one stance foot or the midpoint of both (zeros when none)."""
+        soles = {s: F.pos[self.foot_body[s]] + F.R[self.foot_body[s]] @ self.sole_point for s in ("right", "left")}
+        if len(stance) == 2:
+            return soles, 0.5 * (soles["right"] + soles["left"]), 0.5 * (ref.soles[i, 0] + ref.soles[i, 1])
+        if stance:
+            si = 0 if stance[0] == "right" else 1
+            return soles, soles[stance[0]], ref.soles[i, si]
+        return soles, np.zeros(3), np.zeros(3)
 
     def _centroidal_am(self, F, v, c) -> np.ndarray:
         """Whole-body angular momentum about the COM (world), N·m·s."""

@@ -24,9 +24,9 @@ foot touches but none lies flat the step takes the tracking layer's stable-PD to
 
 Why: with a stance leg between two ball joints (MASS's hip and ankle), the stable-PD tracking
 layer's free-floating filter keeps a few % of the leg's long-axis torques and the pelvis can twist
-about the planted foot. Measured on MASS's walk (README "The Lee 2019 model"): torque-only this layer
-walks 2.1-3.5 s (seeds 0-4; the tracking layer 0.6-1.4 s), but through MASS's muscles only 0.5-1.2 s
-(the tracking layer 1.0-2.3 s), so the tracking layer stays the default.
+about the planted foot. Measured on MASS's walk (README "The Lee 2019 model", seeds 0-4): torque-only
+this layer falls after 1.6-2.6 s (the tracking layer 1.4-2.2 s), through MASS's muscles after
+0.5-1.2 s (the tracking layer 1.0-2.3 s), so the tracking layer stays the default.
 """
 from __future__ import annotations
 
@@ -200,15 +200,8 @@ class WholeBodyLayer(TrackingLayer):
         Jc = F.com_jacobian()
         c = F.com_total
         cv = Jc @ v
-        soles = {s: F.pos[self.foot_body[s]] + F.R[self.foot_body[s]] @ self.sole_point for s in ("right", "left")}
+        soles, sup_act, sup_ref = self._support(F, ref, i, stance)
         sides = {"right": 0, "left": 1}
-        if len(stance) == 2:
-            sup_act = 0.5 * (soles["right"] + soles["left"])
-            sup_ref = 0.5 * (ref.soles[i, 0] + ref.soles[i, 1])
-        elif stance:
-            sup_act, sup_ref = soles[stance[0]], ref.soles[i, sides[stance[0]]]
-        else:  # both feet off the ground: no support to move the COM with
-            sup_act = sup_ref = np.zeros(3)
         c_tgt = sup_act + (ref.com[i] - sup_ref)
         a_com = ref.com_acc[i] + pr["wb_com_kp"] * (c_tgt - c) + pr["wb_com_kd"] * (ref.com_vel[i] - cv)
         q_err = quat_mul(ref.root_quat[i], quat_conj(self._base_quat))
