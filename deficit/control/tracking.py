@@ -322,14 +322,17 @@ class TrackingLayer:
         self.last = {}
 
     # ------------------------------------------------------------------------------------------
+    def _read(self, state):
+        """(frames, generalized velocity) of a state; remembers the base orientation."""
+        self._base_quat = np.asarray(state.base_quat, float)
+        return self.kin.fk_state(state), state_velocity(state)
+
     def desired_torques(self, p, body, io, state, t_s: float) -> np.ndarray:
         ref = self._ensure_ref()
         kin = self.kin
         pr = self.params
         i = ref.index(t_s)
-        F = kin.fk_state(state)
-        self._base_quat = np.asarray(state.base_quat, float)
-        v = state_velocity(state)
+        F, v = self._read(state)
         qd = v[6:]
         # --- which feet support: the clip's contacts, confirmed by the actual feet ------------
         c_ref = ref.contacts[i]

@@ -33,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import nnls
 
-from deficit.control.kinematics import quat_conj, quat_mul, quat_to_rotvec, state_velocity
+from deficit.control.kinematics import quat_conj, quat_mul, quat_to_rotvec
 from deficit.control.tracking import DT, TrackingLayer
 
 
@@ -140,9 +140,7 @@ class WholeBodyLayer(TrackingLayer):
         kin, pr, nd = self.kin, self.params, self.nd
         nv = 6 + nd
         i = ref.index(t_s)
-        F = kin.fk_state(state)
-        self._base_quat = np.asarray(state.base_quat, float)
-        v = state_velocity(state)
+        F, v = self._read(state)
         qd = v[6:]
         # --- support: the clip's stance feet that are near the ground (a walk has no flight) ------
         c_ref = ref.contacts[i]
