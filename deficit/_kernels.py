@@ -78,6 +78,23 @@ def _segments(A, seg_from, seg_to, seg_muscle, n_muscle):
 
 
 @njit(cache=True)
+def _link_wrenches(F, q, pt_anchor, pt_w, pt_link, p0, p1, fb, mo):
+    """Add the anchor forces F of blend points p0..p1 to their links: force fb and moment mo about the
+    link origin (q: the point relative to it)."""
+    for p in range(p0, p1):
+        a = pt_anchor[p]
+        w = pt_w[p]
+        b = pt_link[p]
+        fx, fy, fz = w * F[a, 0], w * F[a, 1], w * F[a, 2]
+        fb[b, 0] += fx
+        fb[b, 1] += fy
+        fb[b, 2] += fz
+        mo[b, 0] += q[p, 1] * fz - q[p, 2] * fy
+        mo[b, 1] += q[p, 2] * fx - q[p, 0] * fz
+        mo[b, 2] += q[p, 0] * fy - q[p, 1] * fx
+
+
+@njit(cache=True)
 def _subtree_sums(mo, fb, sub, j):
     """Summed moment (about the origin) and force of the links in joint j's subtree."""
     sm0 = sm1 = sm2 = 0.0
@@ -128,17 +145,7 @@ def _joint_torques(q, link_pos, R, seg_force, u, seg_from, seg_to, pt_anchor, pt
             F[seg_to[s], i] -= f * u[s, i]
     fb = np.zeros((n_link, 3))
     mo = np.zeros((n_link, 3))
-    for p in range(q.shape[0]):
-        a = pt_anchor[p]
-        w = pt_w[p]
-        b = pt_link[p]
-        fx, fy, fz = w * F[a, 0], w * F[a, 1], w * F[a, 2]
-        fb[b, 0] += fx
-        fb[b, 1] += fy
-        fb[b, 2] += fz
-        mo[b, 0] += q[p, 1] * fz - q[p, 2] * fy
-        mo[b, 1] += q[p, 2] * fx - q[p, 0] * fz
-        mo[b, 2] += q[p, 0] * fy - q[p, 1] * fx
+    _link_wrenches(F, q, pt_anchor, pt_w, pt_link, 0, q.shape[0], fb, mo)
     tau = np.zeros((ndof, 1))
     for j in range(joint_link.shape[0]):
         sm0, sm1, sm2, sf0, sf1, sf2 = _subtree_sums(mo, fb, sub, j)
@@ -221,17 +228,7 @@ def moment_arms(link_pos, link_quat, pt_link, pt_local, pt_anchor, pt_w, n_ancho
                 F[seg_to[s], i] -= u[s, i]
         fb[:, :] = 0.0
         mo[:, :] = 0.0
-        for p in range(pt_start[m], pt_end[m]):
-            a = pt_anchor[p]
-            w = pt_w[p]
-            b = pt_link[p]
-            fx, fy, fz = w * F[a, 0], w * F[a, 1], w * F[a, 2]
-            fb[b, 0] += fx
-            fb[b, 1] += fy
-            fb[b, 2] += fz
-            mo[b, 0] += q[p, 1] * fz - q[p, 2] * fy
-            mo[b, 1] += q[p, 2] * fx - q[p, 0] * fz
-            mo[b, 2] += q[p, 0] * fy - q[p, 1] * fx
+        _link_wrenches(F, q, pt_anchor, pt_w, pt_link, pt_start[m], pt_end[m], fb, mo)
         for j in range(joint_link.shape[0]):
             sm0, sm1, sm2, sf0, sf1, sf2 = _subtree_sums(mo, fb, sub, j)
             if sm0 == 0.0 and sm1 == 0.0 and sm2 == 0.0 and sf0 == 0.0 and sf1 == 0.0 and sf2 == 0.0:

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from deficit.model.humanoid import HumanoidSpec
+from deficit.model.humanoid import FOOT_BODIES, SOLE_HALF_M, SOLE_POINT_M, HumanoidSpec
 
 # DeepMimic's PD gains for the humanoid (humanoid3d character file), per joint class
 KP = {"chest": 1000, "neck": 100, "hip": 500, "knee": 500, "ankle": 400, "shoulder": 400, "elbow": 300}
@@ -102,12 +102,12 @@ def humanoid_rig(spec: HumanoidSpec) -> Rig:
     gain_class = {j.name: joint_kind(j.name) for j in spec.actuated_joints}
     rig = Rig(
         spec=spec, name="humanoid",
-        foot={s: f"{s}_ankle" for s in SIDES}, foot_bodies=("right_ankle", "left_ankle"),
+        foot={s: f"{s}_ankle" for s in SIDES}, foot_bodies=FOOT_BODIES,
         shank={s: f"{s}_knee" for s in SIDES}, thigh={s: f"{s}_hip" for s in SIDES},
         leg_joints={s: (f"{s}_hip", f"{s}_knee", f"{s}_ankle") for s in SIDES},
         trunk_bodies=("root", "chest", "neck"),
         end_effectors=("right_wrist", "left_wrist", "right_ankle", "left_ankle", "neck"),
-        sole_point=np.array([0.045, -0.05, 0.0]), sole_half=np.array([0.0885, 0.045]),
+        sole_point=SOLE_POINT_M.copy(), sole_half=SOLE_HALF_M.copy(),
         leg_length_m=0.85, gain_class=gain_class, pelvis_height_m=0.889540,
     )
     rig.kp, rig.kd = _gains(spec, gain_class, 1.0)

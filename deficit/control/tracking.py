@@ -32,21 +32,13 @@ from deficit.control.kinematics import (
     GRAVITY, Kinematics, cross3, inertia_from_pybullet, quat_conj, quat_mul, quat_to_mat, quat_to_rotvec,
     rotvec_to_quat, state_velocity,
 )
-from deficit.control.rig import KD, KP, REALISTIC_LIMITS, Rig, humanoid_rig, joint_kind, rig_for  # noqa: F401
-from deficit.model.humanoid import humanoid_spec
-from deficit.motion.trajectory import ReferenceTrajectory, quat_slerp  # noqa: F401
+from deficit.control.rig import REALISTIC_LIMITS, Rig, humanoid_rig, rig_for  # noqa: F401 (REALISTIC_LIMITS re-exported)
+from deficit.model.humanoid import SOLE_POINT_M, humanoid_spec
+from deficit.motion.trajectory import ReferenceTrajectory
 
 SIM_HZ = 240.0
 DT = 1.0 / SIM_HZ
-# the built-in humanoid's foot (the rig holds every character's own)
-SOLE_POINT = np.array([0.045, -0.05, 0.0])
-SOLE_HALF = np.array([0.0885, 0.045])  # half length (x), half width (z) of the foot box
-FOOT_LINKS = ("right_ankle", "left_ankle")
-END_EFFECTORS = ("right_wrist", "left_wrist", "right_ankle", "left_ankle", "neck")
-
-
-def _kind(joint: str) -> str:
-    return joint_kind(joint)
+SOLE_POINT = SOLE_POINT_M  # the built-in humanoid's (the rig holds every character's own)
 
 
 def _mat_to_quat(R: np.ndarray) -> np.ndarray:

@@ -11,11 +11,11 @@ import time
 
 import numpy as np
 
-from ..model.humanoid import humanoid_spec, load_humanoid, make_world
+from ..model.humanoid import FOOT_BODIES, humanoid_spec, load_humanoid, make_world
 from ..model.state import StateIO
 
 # bodies allowed to touch the ground (DeepMimic's walk: fall_contact_bodies = all but the ankles)
-FOOT_LINKS = ("right_ankle", "left_ankle")
+FOOT_LINKS = FOOT_BODIES
 
 
 def torque_limit_vector(torque_limits, spec=None) -> np.ndarray | None:

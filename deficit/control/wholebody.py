@@ -86,8 +86,9 @@ class WholeBodyLayer(TrackingLayer):
         h = self.rig.sole_half - self.params["cop_margin_wb"]
         self._inset_corners = np.array([[sx * h[0], 0.0, sz * h[1]] for sx in (-1, 1) for sz in (-1, 1)])
         sp = self.spec
-        self._foot_links = {s: [(sp.bodies[b].index, self.kin.body_index[b]) for b in self.rig.foot_bodies
-                                if b == self.rig.foot[s] or sp.parent_of(b) == self.rig.foot[s]] for s in ("right", "left")}
+        # PyBullet link -> (side, body row) of every foot and toe body
+        self._foot_links = {sp.bodies[b].index: (s, self.kin.body_index[b]) for s in ("right", "left")
+                            for b in self.rig.foot_bodies if b == self.rig.foot[s] or sp.parent_of(b) == self.rig.foot[s]}
 
     # ------------------------------------------------------------------------------------------
     def _pb_maps(self, p, body):
@@ -147,11 +148,10 @@ class WholeBodyLayer(TrackingLayer):
         ref_stance = [sd for sd, c in zip(("right", "left"), c_ref) if c]
         # PyBullet's contact points of the last step: (side, body row, world point) on feet and toes
         cpts = []
-        for sd in ("right", "left"):
-            for link, brow in self._foot_links[sd]:
-                for cp in p.getContactPoints(bodyA=body, linkIndexA=link):
-                    if cp[2] != body:
-                        cpts.append((sd, brow, np.asarray(cp[5], float)))
+        for cp in p.getContactPoints(bodyA=body):  # one query per step
+            hit = self._foot_links.get(cp[3])
+            if hit is not None and cp[2] != body:
+                cpts.append((hit[0], hit[1], np.asarray(cp[5], float)))
         touching = [sd for sd in ("right", "left") if any(c[0] == sd for c in cpts)]
         touching_any = list(touching)
         if pr["flat_gate"]:

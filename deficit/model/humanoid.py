@@ -28,6 +28,10 @@ DEFAULT_SOLVER_ITERATIONS = 10  # as DeepMimic sets; PyBullet's default 50 halve
 
 URDF_RELPATH = "humanoid/humanoid.urdf"
 LINK_FRICTION = 0.9  # lateral friction of every humanoid link, as DeepMimic sets it
+# the foot: box centre (0.045, -0.0225, 0), size (0.177, 0.055, 0.09) in the ankle (foot) link frame
+FOOT_BODIES = ("right_ankle", "left_ankle")  # the bodies allowed to touch the ground
+SOLE_POINT_M = np.array([0.045, -0.05, 0.0])  # middle of the sole in the foot frame
+SOLE_HALF_M = np.array([0.0885, 0.045])  # half length (x) and half width (z) of the sole
 
 
 def pybullet_data_path() -> str:

@@ -30,11 +30,11 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from deficit.control.kinematics import GRAVITY, Kinematics, quat_to_rotvec, rotvec_to_quat
+from deficit.model.humanoid import SOLE_POINT_M as SOLE_POINT  # noqa: F401 (middle of the sole, foot frame)
 from deficit.model.humanoid import humanoid_spec
 from deficit.motion.trajectory import ReferenceTrajectory, quat_slerp
 
 FPS = 60.0
-SOLE_POINT = np.array([0.045, -0.05, 0.0])  # middle of the sole in the ankle (foot) frame
 HIP_Z = 0.084887
 LEGS = {
     "right": ("right_hip", "right_knee", "right_ankle"),

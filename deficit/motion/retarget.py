@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..model.humanoid import humanoid_spec
+from ..model.humanoid import FOOT_BODIES, SOLE_HALF_M, SOLE_POINT_M, humanoid_spec
 from .bvh import Bvh, BvhJoint, write_bvh
 from .presets import (
     HUMANOID_JOINTS, PRESETS, ROLES, MappingError, detect_preset, missing_roles,
@@ -62,9 +62,10 @@ JOINT_ROTATION_ORDER = ("Zrotation", "Yrotation", "Xrotation")  # twist (Y) in t
 DEFAULT_ROOT_OFFSET_M = np.array([0.0, 0.889540, 0.0])
 HEAD_TOP_M = np.array([0.0, 0.2775, 0.0])  # neck sphere centre 0.175 + radius 0.1025
 TOE_M = np.array([0.1335, -0.05, 0.0])  # front of the sole
-# sole corners in the ankle (foot) frame: box centre (0.045, -0.0225, 0), size (0.177, 0.055, 0.09)
-SOLE_POINTS_M = np.array([[0.045 + sx * 0.0885, -0.05, sz * 0.045] for sx in (-1, 1) for sz in (-1, 1)])
-FEET = ("right_ankle", "left_ankle")
+# sole corners in the ankle (foot) frame
+SOLE_POINTS_M = np.array([SOLE_POINT_M + np.array([sx * SOLE_HALF_M[0], 0.0, sz * SOLE_HALF_M[1]])
+                          for sx in (-1, 1) for sz in (-1, 1)])
+FEET = FOOT_BODIES
 
 
 # ----------------------------------------------------------------------------------------------
