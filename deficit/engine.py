@@ -1,6 +1,7 @@
 """The muscle-actuated humanoid in PyBullet: one simulation with the muscle layer in the loop.
 
-`MuscleSim.step(excitation)` advances one physics step (240 Hz by default):
+`MuscleSim.step(excitation)` advances one physics step (the character's rate: 240 Hz for the
+humanoid, a MASS model's metadata.txt sim_hz):
     link frames (one getLinkStates call) -> muscle lengths -> activation dynamics -> Hill forces
     -> joint torques (one setJointMotorControlMultiDofArray call) -> stepSimulation.
 There is no other actuator: motors are disabled at load, no external force is ever applied.
@@ -16,17 +17,19 @@ from pybullet_utils.bullet_client import BulletClient  # noqa: E402
 
 from .fatigue import FirstOrderActivation, InstantActivation, ThreeCCrActivation
 from .model import Character
-from .model.humanoid import DEFAULT_SOLVER_ITERATIONS, DEFAULT_TIMESTEP_S, make_world
+from .model.humanoid import DEFAULT_SOLVER_ITERATIONS, make_world
 from .model.kinematics import link_frames_from_pybullet
 from .model.state import StateIO
 
 
 class MuscleSim:
-    def __init__(self, character: Character, timestep_s: float = DEFAULT_TIMESTEP_S,
+    def __init__(self, character: Character, timestep_s: float | None = None,
                  solver_iterations: int = DEFAULT_SOLVER_ITERATIONS, fatigue: bool = False,
                  keep_passive: bool = False, client: BulletClient | None = None,
                  activation_dynamics: str = "first_order"):
         self.character = character
+        if timestep_s is None:
+            timestep_s = 1.0 / character.sim_hz
         with quiet_c_stdout():
             self.p = client or BulletClient(pybullet.DIRECT)
             self.plane = make_world(self.p, timestep_s, solver_iterations)

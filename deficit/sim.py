@@ -2,8 +2,8 @@
 
     run_episode(config) -> EpisodeResult
 
-Per 240 Hz physics step: the trajectory layer gives desired joint torques; every
-`coordinator_every` steps the coordinator turns them into target activations using the current
+Per physics step (240 Hz; a MASS model at its metadata.txt's sim_hz, MASS's 600 Hz): the trajectory
+layer gives desired joint torques; every `coordinator_every` steps the coordinator turns them into target activations using the current
 moment arms and force capacities (which carry the strength scales); activation dynamics and the
 Hill-type muscles produce the torques that PyBullet integrates. The recorder checks, at the
 recording rate (30 Hz, the clips' frame rate), survival (no body but the feet on the ground,
@@ -159,7 +159,11 @@ def run_episode(config: EpisodeConfig, *, traces: bool = True, frame_callback=No
     character = load_character(config.model)
     policy = build_policy(config, character)
     layer, coordinator = policy.layer, policy.coordinator
-    sim = MuscleSim(character, fatigue=bool(config.options.get("fatigue", False)),
+    hz = config.options.get("sim_hz")  # physics rate override; default: the character's (Character.sim_hz)
+    if hz is not None and not (isinstance(hz, (int, float)) and 60 <= hz <= 10000):
+        raise ValueError(f"option sim_hz={hz!r}: expected a physics rate in Hz between 60 and 10000")
+    sim = MuscleSim(character, timestep_s=None if hz is None else 1.0 / float(hz),
+                    fatigue=bool(config.options.get("fatigue", False)),
                     keep_passive=config.keep_passive_force,
                     activation_dynamics=str(config.options.get("activation_dynamics", DEFAULT_ACTIVATION_DYNAMICS)))
     try:

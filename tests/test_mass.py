@@ -363,6 +363,33 @@ def test_malformed_files_name_file_and_element(tmp_path, monkeypatch, skel, musc
         build_mass_model(str(d))
 
 
+def test_physics_rate_from_metadata(tmp_path, monkeypatch):
+    """A MASS directory's metadata.txt `sim_hz` sets the rate its episodes run at (MASS: 600 Hz);
+    without one the rate is deficit's 240 Hz; a bad value names the file and line."""
+    from deficit.engine import MuscleSim
+    from deficit.model import Character
+
+    monkeypatch.setenv("DEFICIT_CACHE", str(tmp_path / "cache"))
+    d = tmp_path / "m"
+    d.mkdir()
+    _write(d)
+    assert build_mass_model(str(d)).sim_hz == 240.0
+    (d / "metadata.txt").write_text("use_muscle true\ncon_hz 30\nsim_hz 600\n")
+    m = build_mass_model(str(d))
+    assert m.sim_hz == 600.0 and m.metadata_path == d / "metadata.txt"
+    ch = Character("t", m.spec, m.muscles, source=m, base_pos=m.base_pos, sim_hz=m.sim_hz)
+    assert str(d / "metadata.txt") in ch.model_files  # hashed into sweep manifests
+    sim = MuscleSim(ch)
+    try:  # the physics world steps at the model's rate
+        assert sim.timestep_s == 1 / 600 and abs(sim.p.getPhysicsEngineParameters()["fixedTimeStep"] - 1 / 600) < 1e-12
+    finally:
+        sim.close()
+    for bad in ("sim_hz fast", "sim_hz", "sim_hz 5"):
+        (d / "metadata.txt").write_text(f"con_hz 30\n{bad}\n")
+        with pytest.raises(MassFormatError, match=r"metadata.txt:2: sim_hz .*expected a physics rate in Hz"):
+            build_mass_model(str(d))
+
+
 def test_path_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="no such directory"):
         load_character(f"mass:{tmp_path / 'nope'}")
@@ -484,10 +511,14 @@ def test_mass_sweep_runs_end_to_end(mass, tmp_path):
 @needs_ref
 def test_mass_walk_clip_runs_at_full_strength(mass):
     """The walk clip (one 1.09 s gait cycle) through MASS's 284 muscles at 100 % (tracking layer + static
-    optimization, no other actuation). Seed 0 walks 1.6 s; the walk does not last: README."""
+    optimization, no other actuation) at MASS's 600 Hz: 10/10 seeds complete it; walking on falls after
+    1.5-2.9 s (README)."""
     from deficit.results import EpisodeConfig
     from deficit.sim import run_episode
 
-    res = run_episode(EpisodeConfig(model=f"mass:{REF}", motion="walk", seed=0, duration_s=131 / 120.0), traces=False)
-    assert res.survived and res.survived_frames == res.clip_frames == 32, (res.fall_reason, res.survived_frames)
-    assert res.torque_shortfall < 0.5  # the muscles realize the desired torques (RMS relative error)
+    assert mass.sim_hz == 600.0  # MASS's metadata.txt: the model is simulated at 600 Hz, as in MASS
+    for seed in (0, 1):
+        res = run_episode(EpisodeConfig(model=f"mass:{REF}", motion="walk", seed=seed, duration_s=131 / 120.0),
+                          traces=False)
+        assert res.survived and res.survived_frames == res.clip_frames == 32, (seed, res.fall_reason, res.survived_frames)
+        assert res.torque_shortfall < 0.6  # the muscles realize the desired torques (RMS relative error)

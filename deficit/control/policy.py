@@ -37,7 +37,7 @@ class Policy:
     loop: bool
     cycle_s: float
     clip_duration_s: float
-    coordinator_every: int = 1  # activations recomputed every 240 Hz step (the walk needs it)
+    coordinator_every: int = 1  # activations recomputed every physics step (the walk needs it)
     meta: dict = field(default_factory=dict)
 
     def phase(self, t_s: float) -> float:
@@ -166,8 +166,8 @@ def save_policy(path: str | Path, policy: Policy, character: Character, training
         "format_version": FORMAT_VERSION,
         "character": {"id": character.name, "muscle_sha256": character.muscles.sha256},
         "motion": {"id": policy.motion_id, "clip_sha256": policy.clip_sha256},
-        "rates": {"control_hz": float(getattr(policy.layer, "control_hz", 30.0)), "sim_hz": 240.0,
-                  "coordinator_hz": 240.0 / policy.coordinator_every},
+        "rates": {"control_hz": float(getattr(policy.layer, "control_hz", 30.0)), "sim_hz": character.sim_hz,
+                  "coordinator_hz": character.sim_hz / policy.coordinator_every},
         "trajectory_layer": policy.meta.get("trajectory_layer", {"kind": "unknown", "config": {}}),
         "coordinator": {"kind": coord.kind, "config": coord.config(),
                         "state_dict": coord.state_dict() if hasattr(coord, "state_dict") else None},

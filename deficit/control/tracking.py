@@ -36,7 +36,7 @@ from deficit.control.rig import REALISTIC_LIMITS, Rig, humanoid_rig, rig_for  # 
 from deficit.model.humanoid import SOLE_POINT_M, humanoid_spec
 from deficit.motion.trajectory import ReferenceTrajectory
 
-SIM_HZ = 240.0
+SIM_HZ = 240.0  # the rate before reset() reads the world's time step
 DT = 1.0 / SIM_HZ
 SOLE_POINT = SOLE_POINT_M  # the built-in humanoid's (the rig holds every character's own)
 
@@ -151,7 +151,6 @@ class TrackingLayer:
     """Trajectory layer: PD tracking of a reference + balance feedback through the stance legs."""
 
     name = "tracking"
-    control_hz = SIM_HZ
 
     def __init__(
         self,
@@ -216,7 +215,13 @@ class TrackingLayer:
         self.kin = Kinematics(self.spec)
         self.nd = len(self.spec.dof_names)
         self._ref = None
+        self._set_rate(SIM_HZ)
         self._setup_gains()
+
+    def _set_rate(self, hz: float) -> None:
+        """Control (= physics) rate: the stable PD predicts one physics step ahead."""
+        self.control_hz = float(hz)
+        self.dt = 1.0 / self.control_hz
 
     @staticmethod
     def _has_flight(reference) -> bool:
@@ -259,8 +264,8 @@ class TrackingLayer:
 
     def _ensure_ref(self):
         if self._ref is None:
-            self._ref = _Resampled(self.reference, self.kin, self.rig)
-            self._ref.mass_key = tuple(self.kin.mass)
+            self._ref = _Resampled(self.reference, self.kin, self.rig, hz=self.control_hz)
+            self._ref.mass_key = (tuple(self.kin.mass), self.control_hz)
         return self._ref
 
     @property
@@ -274,8 +279,10 @@ class TrackingLayer:
     def reset(self, p, body, io, rng: np.random.Generator) -> None:
         self.kin = Kinematics(self.spec, inertia_from_pybullet(p, body, self.spec))
         self._inertia_diag = np.einsum("bii->bi", self.kin.inertia_local)
-        # the resampled reference depends only on the clip and the body's masses: build it once
-        if self._ref is None or self._ref.mass_key != tuple(self.kin.mass):
+        # control at the world's physics rate (240 Hz; a MASS model's own sim_hz, e.g. 600)
+        self._set_rate(round(1.0 / p.getPhysicsEngineParameters()["fixedTimeStep"], 6))
+        # the resampled reference depends only on the clip, the body's masses and the rate: build it once
+        if self._ref is None or self._ref.mass_key != (tuple(self.kin.mass), self.control_hz):
             self._ref = None
         ref = self._ensure_ref()
         pr = self.params
@@ -379,12 +386,12 @@ class TrackingLayer:
             for s in ("right", "left"):
                 gs[self.leg_dofs[s]] = pr["flight_gain_scale"]
             kp, kd = kp * gs, kd * gs
-        tau_pd = kp * (e - DT * qd) + kd * (qd_ref - qd)
+        tau_pd = kp * (e - self.dt * qd) + kd * (qd_ref - qd)
         # stable PD filter through the (cached) mass matrix
         if self._M is None or self._step % pr["mass_matrix_every"] == 0 or airborne_ref != getattr(self, "_air_prev", False):
             M = F.mass_matrix()
             A = M.copy()
-            A[np.arange(6, 6 + nd), np.arange(6, 6 + nd)] += DT * kd
+            A[np.arange(6, 6 + nd), np.arange(6, 6 + nd)] += self.dt * kd
             self._M = M
             self._Ainv = np.linalg.inv(A)
         self._air_prev = airborne_ref
@@ -667,7 +674,9 @@ def run_torque_only(
 
     p = BulletClient(pybullet.DIRECT)
     try:
-        plane = make_world(p)
+        hz = SIM_HZ if layer.character is None else layer.character.sim_hz
+        dt = 1.0 / hz
+        plane = make_world(p, timestep_s=dt)
         body = load_humanoid(p) if layer.character is None else layer.character.load(p)
         spec = layer.spec
         io = StateIO(p, body, spec)
@@ -676,7 +685,7 @@ def run_torque_only(
         ref = layer._ensure_ref()
         kin = layer.kin
         T = (layer.duration_s if duration_s is None else duration_s) + hold_s
-        n = int(round(T * SIM_HZ))
+        n = int(round(T * hz))
         lim = layer.rig.torque_limits(torque_limits) if torque_limits is not None else None
         foot_links = {spec.bodies[b].index for b in layer.rig.foot_bodies}
         peak = np.zeros(layer.nd)
@@ -687,12 +696,13 @@ def run_torque_only(
         fall_reason, survived, achieved = None, True, True
         frames = {}
         trace = []
-        frame_steps = {int(round(t * SIM_HZ)): t for t in frames_at}
+        frame_steps = {int(round(t * hz)): t for t in frames_at}
+        check_every = max(1, int(round(hz / 30.0)))  # outcome checks at 30 Hz
         t_ctrl = 0.0
         wall0 = time.perf_counter()
         k = 0
         for k in range(n):
-            t = k * DT
+            t = k * dt
             state = io.read()
             c0 = time.perf_counter()
             tau_des = layer.desired_torques(p, body, io, state, t)
@@ -721,7 +731,7 @@ def run_torque_only(
             elif feet_down and in_air_since is not None:
                 flights.append((in_air_since, t))
                 in_air_since = None
-            if k % 8 == 0:
+            if k % check_every == 0:
                 s2 = io.read()
                 Fa = kin.fk_state(s2)
                 j = ref.index(t)
@@ -755,13 +765,13 @@ def run_torque_only(
             return out
         return dict(
             seed=seed, success=bool(survived and achieved and steps == n), survived=survived, achieved=achieved,
-            fall_reason=fall_reason, t_end_s=steps * DT, duration_s=T,
+            fall_reason=fall_reason, t_end_s=steps * dt, duration_s=T,
             peak_torque=per_joint(peak), peak_desired=per_joint(peak_des),
             flights=[(round(a, 4), round(b, 4), round(b - a, 4)) for a, b in flights],
             mean_ee_dev_m=float(np.mean(ee_devs)) if ee_devs else 0.0,
             max_ee_dev_m=float(np.max(ee_devs)) if ee_devs else 0.0,
             max_pelvis_dev_m=pelvis_dev_max,
-            realtime_factor=steps * DT / wall, step_us=wall / steps * 1e6, control_us=t_ctrl / steps * 1e6,
+            realtime_factor=steps * dt / wall, step_us=wall / steps * 1e6, control_us=t_ctrl / steps * 1e6,
             frames=frames, trace=trace,
         )
     finally:

@@ -13,7 +13,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..model import Character
-from ..model.humanoid import DEFAULT_TIMESTEP_S
 from ..muscles import force_length_active, force_length_passive
 from .network import TORQUE_SCALE_NM, NetworkCoordinator, reachable_pairs
 
@@ -38,9 +37,9 @@ def collect_states(layer, character: Character, seconds: float, seeds: list[int]
         rng = np.random.default_rng(seed)
         layer.reset(sim.p, sim.body, sim.io, rng)
         state = sim.io.read()
-        n = int(seconds / DEFAULT_TIMESTEP_S)
+        n = int(seconds / sim.timestep_s)
         for step in range(n):
-            tau = layer.desired_torques(sim.p, sim.body, sim.io, state, step * DEFAULT_TIMESTEP_S)
+            tau = layer.desired_torques(sim.p, sim.body, sim.io, state, step * sim.timestep_s)
             if step % every == 0:
                 pos, quat = sim.link_pos_quat()
                 G, length = mlayer.moment_arms_fast(pos, quat)

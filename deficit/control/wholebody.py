@@ -34,7 +34,7 @@ import numpy as np
 from scipy.optimize import nnls
 
 from deficit.control.kinematics import quat_conj, quat_mul, quat_to_rotvec
-from deficit.control.tracking import DT, TrackingLayer
+from deficit.control.tracking import TrackingLayer
 
 
 def _clip_norm(x: np.ndarray, m: float) -> np.ndarray:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .humanoid import HumanoidSpec, humanoid_spec, load_humanoid
+from .humanoid import DEFAULT_SIM_HZ, HumanoidSpec, humanoid_spec, load_humanoid
 from .muscleset import MuscleSetFile, load_muscle_file
 
 BUILTIN_CHARACTERS = ("humanoid",)
@@ -34,6 +34,7 @@ class Character:
     source: object = None  # the importer's model (deficit.model.mass.MassModel for mass:PATH), or None
     base_pos: tuple = DEFAULT_BASE_POS  # base position at the rest pose, feet on the ground
     primary_axes: dict | None = None  # group -> (dof, sign, action) for `model check`; None: the humanoid's
+    sim_hz: float = DEFAULT_SIM_HZ  # physics rate its episodes run at (MASS models: metadata.txt's sim_hz)
 
     def load(self, p, base_pos=None, base_quat=(0, 0, 0, 1)) -> int:
         """Load this character into a connected PyBullet client, every motor disabled; returns its body id."""
@@ -51,7 +52,8 @@ class Character:
 
             return [humanoid_urdf_path()] + sorted(str(p) for p in asset_path("").glob("*.yaml"))
         m = self.source
-        return [str(m.skeleton_path), str(m.muscle_path), str(m.urdf_path)]
+        meta = [str(m.metadata_path)] if m.metadata_path is not None else []
+        return [str(m.skeleton_path), str(m.muscle_path), str(m.urdf_path)] + meta
 
     @property
     def muscle_names(self) -> list[str]:

@@ -23,7 +23,8 @@ import numpy as np
 
 GLOBAL_SCALING = 0.25  # DeepMimic loads humanoid.urdf at quarter scale
 GRAVITY_MPS2 = 9.81
-DEFAULT_TIMESTEP_S = 1.0 / 240.0  # DeepMimic's simulation rate
+DEFAULT_SIM_HZ = 240.0  # DeepMimic's simulation rate (characters may set their own: Character.sim_hz)
+DEFAULT_TIMESTEP_S = 1.0 / DEFAULT_SIM_HZ
 DEFAULT_SOLVER_ITERATIONS = 10  # as DeepMimic sets; PyBullet's default 50 halves speed
 
 URDF_RELPATH = "humanoid/humanoid.urdf"

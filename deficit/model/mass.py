@@ -56,7 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .humanoid import LINK_FRICTION, BodySpec, HumanoidSpec, JointSpec, disable_motors, dof_names_of
+from .humanoid import DEFAULT_SIM_HZ, LINK_FRICTION, BodySpec, HumanoidSpec, JointSpec, disable_motors, dof_names_of
 from .muscleset import MuscleDef, MuscleSetFile
 
 LBS_RADIUS_M = 0.08  # MASS: intermediate waypoints closer than this to a joint origin are blended
@@ -202,6 +202,31 @@ def resolve_paths(arg: str) -> tuple[Path, Path]:
                              f"name one: mass:{d}/human.xml,{d}/{cands[0].name}")
         return skel, pick[0]
     return skel, cands[0]
+
+
+def read_sim_hz(meta: Path) -> float:
+    """The `sim_hz N` line of a MASS metadata.txt (the rate MASS simulates the model at), else 240."""
+    for lineno, line in enumerate(meta.read_text(errors="replace").splitlines(), start=1):
+        t = line.split()
+        if t and t[0] == "sim_hz":
+            try:
+                hz = float(t[1]) if len(t) >= 2 else float("nan")
+            except ValueError:
+                hz = float("nan")
+            if not (np.isfinite(hz) and 60.0 <= hz <= 10000.0):
+                raise MassFormatError(f"{meta}:{lineno}: sim_hz {' '.join(t[1:]) or '(missing)'!s}: "
+                                      f"expected a physics rate in Hz between 60 and 10000")
+            return hz
+    return DEFAULT_SIM_HZ
+
+
+def metadata_path(arg: str) -> Path | None:
+    """metadata.txt of a 'mass:DIR' model, or None (two files given, or no metadata.txt)."""
+    arg = arg.strip()
+    if "," in arg:
+        return None
+    meta = Path(os.path.expanduser(arg)) / "metadata.txt"
+    return meta if meta.is_file() else None
 
 
 # -------------------------------------------------------------------------------------- parsing
@@ -439,6 +464,8 @@ class MassModel:
     end_effectors: list
     link_origin_world: dict  # body -> rest-pose link origin, deficit world, relative to the base
     notes: list = field(default_factory=list)
+    metadata_path: Path | None = None  # the directory's metadata.txt, when there is one
+    sim_hz: float = DEFAULT_SIM_HZ  # physics rate: metadata.txt's sim_hz (MASS: 600), else 240
 
     # ---------------------------------------------------------------- BVH (MASS's BVH rules)
     def pose_from_bvh(self, bvh, frame: int, ground_offset: np.ndarray | None = None):
@@ -590,8 +617,10 @@ def build_mass_model(arg: str) -> MassModel:
     urdf = cache_dir() / "mass" / sha / "character.urdf"
     if not urdf.exists():
         _write_urdf(urdf, nodes, spec, origin, root, sha, skel_path, mus_path)
+    meta = metadata_path(arg)
     return MassModel(skel_path, mus_path, sha, nodes, units, spec, mfile, urdf, base_pos, bvh_map,
-                     [n.name for n in nodes if n.endeffector], origin, notes)
+                     [n.name for n in nodes if n.endeffector], origin, notes, meta,
+                     read_sim_hz(meta) if meta is not None else DEFAULT_SIM_HZ)
 
 
 # ------------------------------------------------------------------------------------------ URDF
@@ -691,4 +720,4 @@ def mass_character(arg: str):
 
     m = build_mass_model(arg)
     return Character(name=f"mass:{arg}", spec=m.spec, muscles=m.muscles, source=m, base_pos=m.base_pos,
-                     primary_axes=PRIMARY_AXES)
+                     primary_axes=PRIMARY_AXES, sim_hz=m.sim_hz)
