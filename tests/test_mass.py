@@ -522,3 +522,68 @@ def test_mass_walk_clip_runs_at_full_strength(mass):
                           traces=False)
         assert res.survived and res.survived_frames == res.clip_frames == 32, (seed, res.fall_reason, res.survived_frames)
         assert res.torque_shortfall < 0.6  # the muscles realize the desired torques (RMS relative error)
+
+
+@needs_ref
+def test_mass_walk_reference_yaw_momentum(mass):
+    """The walking layer's target yaw momentum is the clip's own: checked against an independent
+    finite difference of every body's pose (L = sum m (r - c) x v + I w), and it swings by more than
+    +-1 N·m·s each step as mocap walking does."""
+    from scipy.spatial.transform import Rotation
+
+    from deficit.control.policy import default_policy
+    from deficit.engine import MuscleSim
+
+    layer = default_policy("walk", mass).layer
+    sim = MuscleSim(mass)
+    try:
+        layer.reset(sim.p, sim.body, sim.io, np.random.default_rng(0))
+    finally:
+        sim.close()
+    ref, kin = layer._ref, layer.kin
+    assert ref.hz == 600.0 and layer.params["heading_frame"] and layer.params["yaw_gain"] > 0
+
+    def frames(i):
+        return kin.fk(ref.root_pos[i], ref.root_quat[i], ref.joint_list(i))
+
+    def finite_difference_L(i):
+        a, b = frames(i - 1), frames(i + 1)
+        dt = 2.0 / ref.hz
+        c = frames(i).com_total
+        L = np.zeros(3)
+        for k in range(len(kin.mass)):
+            w = Rotation.from_matrix(b.R[k] @ a.R[k].T).as_rotvec() / dt
+            I_w = a.R[k] @ kin.inertia_local[k] @ a.R[k].T
+            L += kin.mass[k] * np.cross(0.5 * (a.com[k] + b.com[k]) - c, (b.com[k] - a.com[k]) / dt) + I_w @ w
+        return L[1]
+
+    n = int(round(ref.hz * 131 / 120.0))
+    idx = range(5, n, 37)
+    ours = np.array([layer._ref_yaw_momentum(ref, i) for i in idx])
+    fd = np.array([finite_difference_L(i) for i in idx])
+    assert np.max(np.abs(ours - fd)) < 0.05, np.c_[ours, fd]
+    assert ours.max() > 1.0 and ours.min() < -1.0
+
+
+def test_heading_helpers():
+    from deficit.control.tracking import _heading, _rot_y
+
+    for a in (-3.0, -1.2, 0.0, 0.4, 2.9):
+        R = _rot_y(a)
+        assert abs(_heading(R) - a) < 1e-12 and np.allclose(R @ R.T, np.eye(3))
+        assert np.allclose(R @ [1.0, 0, 0], [np.cos(a), 0, -np.sin(a)])  # +X turns toward -Z for a > 0
+
+
+@needs_ref
+@pytest.mark.slow
+def test_mass_walks_on_after_the_clip(mass):
+    """Beyond one gait cycle: with the heading frame and the yaw-momentum control, seeds 0-4 walk at
+    least 2 s through the muscles (measured 2.2-5.0 s; without them 4 of these 5 fell before 2 s)."""
+    from deficit.results import EpisodeConfig
+    from deficit.sim import run_episode
+
+    lasted = []
+    for seed in range(5):
+        res = run_episode(EpisodeConfig(model=f"mass:{REF}", motion="walk", seed=seed, duration_s=2.0), traces=False)
+        lasted.append(res.sim_time_s if res.survived else res.fall_time_s)
+    assert sum(t >= 2.0 - 1e-9 for t in lasted) >= 4, lasted

@@ -47,6 +47,16 @@ def _mat_to_quat(R: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(R).as_quat()
 
 
+def _heading(R: np.ndarray) -> float:
+    """Heading (rad about +Y) of a frame: the angle of its +X axis in the ground plane."""
+    return float(np.arctan2(-R[2, 0], R[0, 0]))
+
+
+def _rot_y(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
 def torque_limit_vector(limits: dict | None = None, rig: Rig | None = None) -> np.ndarray:
     """Per-dof caps from {'hip': 90, ...} (joint class) or {'right_hip': 90, ...} (default: the humanoid)."""
     return (rig or humanoid_rig(humanoid_spec())).torque_limits(limits)
@@ -183,6 +193,9 @@ class TrackingLayer:
         swing_cv: float | None = None,
         swing_max_rad: float = 0.4,
         walking: bool | None = None,
+        heading_frame: bool | None = None,
+        yaw_gain: float | None = None,
+        yaw_max_nm_per_kg: float = 0.2,
         character=None,
     ):
         self.reference = reference
@@ -196,10 +209,15 @@ class TrackingLayer:
             am_gain=am_gain, early_takeoff=early_takeoff, drift_gain=drift_gain, drift_vmax=drift_vmax,
             place_abs=place_abs, place_abs_max=place_abs_max, corner_contact=corner_contact,
             swing_cd=swing_cd, swing_cv=swing_cv, swing_max_rad=swing_max_rad, walking=walking,
+            heading_frame=heading_frame, yaw_gain=yaw_gain, yaw_max_nm_per_kg=yaw_max_nm_per_kg,
         )
         if walking is None:  # a looping clip without flight phases
             walking = bool(getattr(reference, "loop", False)) and not self._has_flight(reference)
         self.params["walking"] = walking
+        if heading_frame is None:  # walking: the clip's world quantities follow the character's heading
+            self.params["heading_frame"] = walking
+        if yaw_gain is None:  # walking: whole-body yaw momentum tracks the clip's
+            self.params["yaw_gain"] = 60.0 if walking else 0.0
         if swing_cd is None:  # SIMBICON-style swing-foot placement: walking clips only
             self.params["swing_cd"] = 0.5 if walking else 0.0
         if swing_cv is None:
@@ -333,6 +351,7 @@ class TrackingLayer:
         i = ref.index(t_s)
         F, v = self._read(state)
         qd = v[6:]
+        self._Rh = self._heading_rotation(ref, i) if pr["heading_frame"] else None
         # --- which feet support: the clip's contacts, confirmed by the actual feet ------------
         c_ref = ref.contacts[i]
         soles_y = {sd: (F.pos[self.foot_body[sd]] + F.R[self.foot_body[sd]] @ self.sole_point)[1] for sd in ("right", "left")}
@@ -439,14 +458,17 @@ class TrackingLayer:
         # COM target relative to the actual supporting feet
         soles, sup_act, sup_ref = self._support(F, ref, i, stance)
         c_tgt = c.copy()
-        c_tgt[[0, 2]] = sup_act[[0, 2]] + (ref.com[i] - sup_ref)[[0, 2]]
+        Rh = self._Rh
+        off = ref.com[i] - sup_ref
+        c_tgt[[0, 2]] = sup_act[[0, 2]] + (off if Rh is None else Rh @ off)[[0, 2]]
         a = np.zeros(3)
-        v_tgt = ref.com_vel[i].copy()
+        v_tgt = ref.com_vel[i].copy() if Rh is None else Rh @ ref.com_vel[i]
+        a_ref = ref.com_acc[i] if Rh is None else Rh @ ref.com_acc[i]
         if pr["drift_gain"] > 0.0:
             # hops drift: ask for a small horizontal COM velocity back toward the clip's absolute
             # COM, so the take-off (and the landing placed under the predicted COM) undo the drift
             v_tgt[[0, 2]] += np.clip(pr["drift_gain"] * (ref.com[i] - c)[[0, 2]], -pr["drift_vmax"], pr["drift_vmax"])
-        a[[0, 2]] = pr["com_kp"] * (c_tgt - c)[[0, 2]] + pr["com_kd"] * (v_tgt - cv)[[0, 2]] + ref.com_acc[i][[0, 2]]
+        a[[0, 2]] = pr["com_kp"] * (c_tgt - c)[[0, 2]] + pr["com_kd"] * (v_tgt - cv)[[0, 2]] + a_ref[[0, 2]]
         # vertical: pelvis height (not COM height, arms move) with the reference acceleration
         y, yv = F.pos[1, 1], v[1]
         if push_acc is not None:  # late take-off: continue the push
@@ -486,11 +508,25 @@ class TrackingLayer:
         mt = kin.mass[self.trunk_bodies]
         wt = mt @ F.body_angular_velocities(v)[self.trunk_bodies] / mt.sum()
         q_root = self._base_quat
-        q_err = quat_mul(ref.root_quat[i], quat_conj(q_root))
+        q_tgt = ref.root_quat[i] if Rh is None else quat_mul(_mat_to_quat(Rh), ref.root_quat[i])
+        q_err = quat_mul(q_tgt, quat_conj(q_root))
         T = pr["orient_kp"] * quat_to_rotvec(q_err) - pr["orient_kd"] * wt
-        T[1] = 0.0  # no pelvis yaw through the legs
+        T[1] = 0.0  # no pelvis yaw through the legs (walking: the yaw momentum below)
         ax, org = F.dof_axes()
         csub = F.subtree_com()
+        My = self._yaw_moment(F, v, c, ref, i) if pr["yaw_gain"] > 0.0 else 0.0
+        couple = np.zeros(3)
+        if My != 0.0 and len(stance) == 2:
+            # double support: the yaw moment from a pair of opposite horizontal forces at the two soles,
+            # f at the right and -f at the left: ((p_r - p_l) x f)_y = My for f = My/|d|^2 (d_z, 0, -d_x)
+            d = soles["right"] - soles["left"]
+            d[1] = 0.0
+            couple = My / max(float(d @ d), 1e-4) * np.array([d[2], 0.0, -d[0]])
+            My = 0.0
+        # single support: through the stance ankle, which MASS's muscles turn about its long axis with
+        # only 5-20 N·m (measured), so capped
+        cap = pr["yaw_max_nm_per_kg"] * m
+        Ty = np.array([0.0, float(np.clip(My, -cap, cap)), 0.0])
         for s in stance:
             share = shares[s]
             Fi = share * Fc
@@ -505,11 +541,46 @@ class TrackingLayer:
             # pelvis torque through this hip (hip torque acts on the pelvis with opposite sign)
             hs = self.hip_dofs[s]
             t_leg[:3] += -(ax[hs] @ (share * T))
+            if Ty[1] != 0.0:  # a world yaw torque on the body through the whole chain, foot to pelvis
+                t_leg += -(ax[6 + dofs] @ Ty)
             # clamp the ankle torque so its centre of pressure stays on the sole
             t_leg[-3:] = self._clamp_ankle(F, s, t_leg[-3:], Fi, soles[s], dcop)
             tau[dofs] += t_leg
+            if couple.any():
+                # ground force +-couple at this sole: the leg pushes its sole the other way (pelvis-rooted
+                # sole Jacobian: hip flexion/extension and ab/adduction make the yaw moment, not the ankle)
+                g = couple if s == "right" else -couple
+                tau[dofs] += cross3(ax[6 + dofs], soles[s] - org[6 + dofs]) @ (-g)
         self.last = dict(cop=cop_c, F=Fc, shares=shares, com=c, com_tgt=c_tgt, dcop=dcop, L=getattr(self, "_L", None))
         return tau
+
+    def _heading_rotation(self, ref, i) -> np.ndarray:
+        """Rotation about +Y by the pelvis heading minus the clip's: the clip's COM offsets, velocities
+        and orientations, turned by it, are asked of the character in its own heading (a walk may turn)."""
+        return _rot_y(_heading(quat_to_mat(self._base_quat)) - _heading(quat_to_mat(ref.root_quat[i])))
+
+    def _yaw_moment(self, F, v, c, ref, i) -> float:
+        """World yaw moment (N·m) that brings the whole-body yaw momentum about the COM to the clip's:
+        dL_ref/dt + yaw_gain (L_ref - L). Mocap walking swings L_y by +-1.4 N·m·s every step (MASS's
+        walk); left alone, the character's went the other way and spun it about the stance foot."""
+        Lr = self._ref_yaw_momentum
+        dLr = (Lr(ref, min(i + 1, ref.n - 1)) - Lr(ref, max(i - 1, 0))) * ref.hz / 2.0
+        return self.params["yaw_gain"] * (Lr(ref, i) - float(self._centroidal_am(F, v, c)[1])) + dLr
+
+    def _ref_yaw_momentum(self, ref, i) -> float:
+        """The clip's whole-body angular momentum about its COM, vertical component (N·m·s)."""
+        cache = getattr(ref, "_Ly", None)
+        if cache is None:
+            cache = ref._Ly = {}
+        if i not in cache:
+            ip, inx = max(i - 1, 0), min(i + 1, ref.n - 1)
+            dq = quat_mul(ref.root_quat[inx], quat_conj(ref.root_quat[ip]))
+            w_root = quat_to_rotvec(dq) * ref.hz / max(inx - ip, 1)
+            jw = [ref.w_sph[i][k] if is_s else np.array([ref.w_rev[i, k]]) for is_s, k in ref._order]
+            vr = np.concatenate([ref.root_vel[i], w_root] + [np.atleast_1d(x) for x in jw])
+            Fr = self.kin.fk(ref.root_pos[i], ref.root_quat[i], ref.joint_list(i))
+            cache[i] = float(Fr.momentum(vr, Fr.com_total)[0][1])
+        return cache[i]
 
     def _support(self, F, ref, i, stance):
         """({side: sole centre}, actual support point, the clip's support point) for the stance feet:
@@ -557,17 +628,15 @@ class TrackingLayer:
         qr_sph = qr_sph.copy()
         for sd in stance:
             fb = self.foot_body[sd]
-            fwd = F.R[fb][:, 0]
-            yaw = np.arctan2(-fwd[2], fwd[0])
-            c, s_ = np.cos(yaw), np.sin(yaw)
-            R_flat = np.array([[c, 0.0, s_], [0.0, 1.0, 0.0], [-s_, 0.0, c]])
+            R_flat = _rot_y(_heading(F.R[fb]))
             ak = self._sph_index[self.rig.leg_joints[sd][2]]
             q = _mat_to_quat(F.R[self.shank_body[sd]].T @ R_flat)
             qr_sph[ak] = q if np.dot(q, qr_sph[ak]) >= 0 else -q
         return qr_sph
 
     def _swing_targets(self, F, v, ref, i, qr_sph, stance: str):
-        """Single support of a walk: the swing thigh keeps the reference's world orientation and is
+        """Single support of a walk: the swing thigh keeps the reference's world orientation (in the
+        character's heading frame) and is
         rotated so the foot lands farther when the COM is ahead of / faster than the reference
         relative to the stance foot (SIMBICON, Yin et al. 2007: theta = theta_ref + cd d + cv v,
         here as foot displacement cd (d - d_ref) + cv (v - v_ref))."""
@@ -578,15 +647,16 @@ class TrackingLayer:
         cv = F.com_jacobian() @ v
         fb = self.foot_body[stance]
         sole = F.pos[fb] + F.R[fb] @ self.sole_point
-        d_err = (c - sole) - (ref.com[i] - ref.soles[i, si])
-        v_err = cv - ref.com_vel[i]
+        Rh = self._Rh if self._Rh is not None else np.eye(3)
+        d_err = (c - sole) - Rh @ (ref.com[i] - ref.soles[i, si])
+        v_err = cv - Rh @ ref.com_vel[i]
         delta = pr["swing_cd"] * d_err + pr["swing_cv"] * v_err
         L = self.rig.leg_length_m
         rot = np.clip(np.array([-delta[2] / L, 0.0, delta[0] / L]), -pr["swing_max_rad"], pr["swing_max_rad"])
         qr_sph = qr_sph.copy()
         hk = self._sph_index[self.rig.leg_joints[sw][0]]
         Rp = F.R[1]
-        R_thigh_w = quat_to_mat(rotvec_to_quat(rot)) @ (quat_to_mat(ref.root_quat[i]) @ quat_to_mat(qr_sph[hk]))
+        R_thigh_w = quat_to_mat(rotvec_to_quat(rot)) @ (Rh @ quat_to_mat(ref.root_quat[i]) @ quat_to_mat(qr_sph[hk]))
         qr_sph[hk] = _mat_to_quat(Rp.T @ R_thigh_w)
         self.last = dict(swing_delta=delta, swing=sw)
         return qr_sph
