@@ -506,6 +506,30 @@ def test_mass_sweep_runs_end_to_end(mass, tmp_path):
     man = json.loads((out / "manifest.json").read_text())
     assert str(REF / "motion" / "walk.bvh") in man["files"]["clips"]
     assert str(REF / "human.xml") in man["files"]["model"]
+    assert str(REF / "metadata.txt") in man["files"]["model"]  # it sets the physics rate
+
+
+@needs_ref
+def test_mass_train_network_coordinator(mass, tmp_path):
+    """`deficit train --model mass:PATH` trains MASS's coordination network (short run) into a
+    checkpoint that loads for that character and clip and selects the network coordinator."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from deficit.cli import app
+    from deficit.control.policy import load_policy
+
+    ck = tmp_path / "mass_walk.pt"
+    r = CliRunner().invoke(app, ["train", "--model", f"mass:{REF}", "--motion", "walk", "--seconds", "0.5",
+                                 "--seeds", "1", "--epochs", "3", "--out", str(ck), "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output[r.output.index("{"):])["samples"] > 100
+    pol = load_policy(str(ck), "walk", mass, {"coordinator": "network"})
+    assert pol.coordinator.kind == "network" and pol.layer.character is mass
+    from deficit.control.policy import read_checkpoint
+
+    assert read_checkpoint(ck)["rates"]["sim_hz"] == 600.0
 
 
 @needs_ref

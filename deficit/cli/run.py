@@ -137,6 +137,7 @@ def train(
     epochs: int = typer.Option(300, "--epochs"),
     batch: int = typer.Option(64, "--batch"),
     seed: int = typer.Option(0, "--seed"),
+    model: str = typer.Option("humanoid", "--model", help="Character: humanoid or mass:PATH."),
     json_out: bool = typer.Option(False, "--json"),
 ):
     """Train what the motion needs (the muscle-coordination network) on CPU and write a checkpoint.
@@ -151,9 +152,9 @@ def train(
     from ..control.train import collect_states, realization_error, train_network
     from ..model import load_character
 
-    ch = load_character("humanoid")
     try:
-        mid, _ = motion_source(motion)
+        ch = load_character(model)
+        mid, _ = motion_source(motion, ch)
         pol = default_policy(motion, ch)
     except (FileNotFoundError, ValueError, KeyError) as e:
         _fail(str(e))
