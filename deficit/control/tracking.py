@@ -1,6 +1,6 @@
 """Tracking controller (trajectory layer) for balance, jumping jacks and any user clip.
 
-Desired joint torques, every 240 Hz step, are the sum of
+Desired joint torques, every physics step (240 Hz; a MASS model's own rate), are the sum of
   1. stable PD (Tan et al. 2011) toward the reference pose, on the whole-body mass matrix of the
      floating base (our own, deficit.control.kinematics; cached for `mass_matrix_every` steps):
      tau = [M (M + dt Kd)^-1 (Kp (q_ref - q - dt qd) + Kd (qd_ref - qd))]_actuated;
@@ -19,6 +19,12 @@ Desired joint torques, every 240 Hz step, are the sum of
      and the body does not rotate forward in flight); in flight no gravity compensation, stiffer
      leg gains, and foot placement: the hip targets are rotated so the feet land where the
      predicted landing COM needs them.
+  5. walks (looping clips without flight): SIMBICON swing-foot placement; everything the clip
+     says in world coordinates (COM offsets and velocities, pelvis orientation, swing thigh) is
+     asked in the character's heading frame, so the walk may turn instead of fighting its own
+     heading; the whole-body yaw momentum about the COM is steered toward the clip's
+     (dL_ref/dt + yaw_gain (L_ref - L)) by opposite horizontal forces at the two soles in double
+     support and through the stance chain, capped at yaw_max_nm_per_kg, in single support.
 
 No external or root forces: the torques returned are the only actuation.
 """
@@ -37,7 +43,6 @@ from deficit.model.humanoid import SOLE_POINT_M, humanoid_spec
 from deficit.motion.trajectory import ReferenceTrajectory
 
 SIM_HZ = 240.0  # the rate before reset() reads the world's time step
-DT = 1.0 / SIM_HZ
 SOLE_POINT = SOLE_POINT_M  # the built-in humanoid's (the rig holds every character's own)
 
 
@@ -636,10 +641,9 @@ class TrackingLayer:
 
     def _swing_targets(self, F, v, ref, i, qr_sph, stance: str):
         """Single support of a walk: the swing thigh keeps the reference's world orientation (in the
-        character's heading frame) and is
-        rotated so the foot lands farther when the COM is ahead of / faster than the reference
-        relative to the stance foot (SIMBICON, Yin et al. 2007: theta = theta_ref + cd d + cv v,
-        here as foot displacement cd (d - d_ref) + cv (v - v_ref))."""
+        character's heading frame) and is rotated so the foot lands farther when the COM is ahead of /
+        faster than the reference relative to the stance foot (SIMBICON, Yin et al. 2007:
+        theta = theta_ref + cd d + cv v, here as foot displacement cd (d - d_ref) + cv (v - v_ref))."""
         pr = self.params
         sw = "left" if stance == "right" else "right"
         si = 0 if stance == "right" else 1
