@@ -1094,8 +1094,17 @@ def run_sweep(
         episodes=df,
         tolerance=tol,
         errors=errors,
-        warnings=list(run_info.get("warnings", [])),
+        warnings=list(run_info.get("warnings", [])) + _baseline_warnings(df),
     )
+
+
+def _baseline_warnings(df) -> list[str]:
+    """Experiments that fail at 100 % strength (deficit.report.tables.baseline_failures)."""
+    if df is None or len(df) == 0 or "success" not in df:
+        return []
+    from .report.tables import baseline_failures
+
+    return baseline_failures(df)
 
 
 def load_episodes(out_dir: str | os.PathLike):

@@ -109,6 +109,26 @@ def test_tolerance_csv_is_used_when_present_else_recomputed(tmp_path):
     assert table.iloc[0].first_failing_level == pytest.approx(0.8)
 
 
+def test_failing_baseline_is_flagged(tmp_path):
+    """An experiment that fails at 100 % strength gets a warning (page and JSON): its tolerated level
+    would otherwise read as a deficit's effect."""
+    root = S.write_synthetic_results(tmp_path / "r", motions=("jumping_jacks",))
+    out = render_report(root, root / "report.html")
+    assert not T.baseline_failures(load_results(root).episodes) and out.summary["warnings"] == []
+    ep = pd.read_parquet(root / "episodes.parquet")
+    full = np.isclose(ep["level"], 1.0)
+    first = full & (ep["seed"] == ep.loc[full, "seed"].min())
+    ep.loc[first, ["success", "survived", "fall_reason", "survived_frames"]] = [False, False, "pelvis_low", 7]
+    ep.to_parquet(root / "episodes.parquet", index=False)
+    (root / "tolerance.csv").unlink()
+    out = render_report(root, root / "report.html")
+    msgs = out.summary["warnings"]
+    assert len(msgs) == 1 and msgs[0].startswith("jumping_jacks / shoulder_abductors / both: fails at 100 % strength in 1 of ")
+    assert "pelvis_low" in msgs[0] and "survived 7-" in msgs[0]
+    html = (root / "report.html").read_text()
+    assert "Fails at full strength" in html and "fails at 100 % strength in 1 of" in html
+
+
 # ---------------------------------------------------------------- compensation
 
 def test_compensation_ranking_against_same_seed_baseline(full):

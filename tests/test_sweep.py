@@ -96,7 +96,7 @@ def fake_episode(config: EpisodeConfig, *, traces: bool = True) -> EpisodeResult
     need = max([_NEED.get(m.rsplit("_", 1)[0], 0.0) for m in config.strength] + [0.0])
     weakest = min(config.strength.values(), default=1.0)
     # a seed-dependent margin, so that levels near the threshold differ across seeds
-    ok = weakest + 0.06 * rng.standard_normal() >= need
+    ok = weakest + 0.06 * rng.standard_normal() >= need and config.target not in opts.get("fail_all_for", [])
     frames = CLIP_FRAMES if ok else int(CLIP_FRAMES * 0.9 * weakest / max(need, 1e-6))
     ch = FakeCharacter()
     n = 24
@@ -201,6 +201,15 @@ def test_unknown_names_list_closest():
         expand(make_exp(groups=[], muscles=["solues"]), ch)
     with pytest.raises(SweepError, match="nothing to weaken"):
         expand(make_exp(groups=[]), ch)
+
+
+def test_failing_baseline_is_warned(tmp_path):
+    """A target whose motion fails already at 100 % strength is named in the summary's warnings."""
+    s = run_sweep(make_exp(options={"fail_all_for": ["plantar_flexors"]}), tmp_path / "r", episode_fn=FAKE,
+                  character=FakeCharacter())
+    msgs = [w for w in s.warnings if "fails at 100 % strength" in w]
+    assert len(msgs) == 1 and msgs[0].startswith("walk / plantar_flexors / both: fails at 100 % strength in 2 of 2 seeds")
+    assert "gluteus_medius" not in " ".join(s.warnings)
 
 
 def test_sweep_writes_schema_and_tolerance(tmp_path):

@@ -193,6 +193,7 @@ def render_report(results_dir: str | Path, out_html: str | Path | None = None,
     groups = results.groups()
     groups_df = pd.DataFrame({"group": list(groups), "muscles": [", ".join(m) for m in groups.values()]})
     warnings = list(dict.fromkeys(results.warnings))
+    baseline_failures = T.baseline_failures(ep)
     manifest_json = json.dumps(results.manifest, indent=2, sort_keys=True, default=str)
     status = "in progress" if results.in_progress else "complete"
     context = {
@@ -213,6 +214,7 @@ def render_report(results_dir: str | Path, out_html: str | Path | None = None,
         "motions": motions,
         "groups": table_html(groups_df) if len(groups_df) else None,
         "warnings": warnings,
+        "baseline_failures": baseline_failures,
         "manifest_facts": _manifest_facts(results.manifest),
         "manifest_json": manifest_json,
         "files_dir": rel_dir,
@@ -226,7 +228,7 @@ def render_report(results_dir: str | Path, out_html: str | Path | None = None,
         "tables": {k: str(v) for k, v in tables_written.items()},
         "tolerance": json.loads(tol[KEY + ["seeds", "tolerated_level", "first_failing_level",
                                            "incomplete"]].to_json(orient="records")),
-        "warnings": warnings,
+        "warnings": baseline_failures + warnings,
     }
     return ReportOutput(out, files_dir, figures, tables_written, report_summary)
 

@@ -255,6 +255,25 @@ def failure_table(episodes: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows).sort_values(KEY + ["level"], ascending=[True, True, True, False])
 
 
+def baseline_failures(episodes: pd.DataFrame) -> list[str]:
+    """One warning per experiment whose full-strength (100 %) episodes did not all succeed: there the
+    motion fails without any deficit, so its tolerated level measures the controller, not the
+    weakness (e.g. the Lee 2019 walk over a 20 s episode)."""
+    out = []
+    full = episodes[np.isclose(episodes["level"], 1.0)]
+    for key, grp in full.groupby(KEY):
+        ok = int(grp["success"].astype(bool).sum())
+        if ok < len(grp):
+            reasons = grp.loc[~grp["success"].astype(bool), "fall_reason"].replace("", "not achieved")
+            frames = pd.to_numeric(grp["survived_frames"], errors="coerce")
+            out.append(f"{' / '.join(map(str, key))}: fails at 100 % strength in {len(grp) - ok} of {len(grp)} "
+                       f"seeds ({', '.join(sorted(set(reasons)))}; survived {int(frames.min())}-{int(frames.max())} "
+                       f"of {int(grp['clip_frames'].max())} frames): the motion fails without any deficit, so "
+                       f"its tolerated level says nothing about the weakness; shorten the episode or fix the "
+                       f"baseline first")
+    return out
+
+
 # ---------------------------------------------------------------- compensation
 
 def baseline_level(episodes: pd.DataFrame, motion: str) -> float:
