@@ -265,12 +265,14 @@ def baseline_failures(episodes: pd.DataFrame) -> list[str]:
         ok = int(grp["success"].astype(bool).sum())
         if ok < len(grp):
             reasons = grp.loc[~grp["success"].astype(bool), "fall_reason"].replace("", "not achieved")
-            frames = pd.to_numeric(grp["survived_frames"], errors="coerce")
+            frames = pd.to_numeric(grp["survived_frames"], errors="coerce").dropna()
+            clip = pd.to_numeric(grp["clip_frames"], errors="coerce").dropna()
+            alive = (f"; survived {int(frames.min())}-{int(frames.max())} of {int(clip.max())} frames"
+                     if len(frames) and len(clip) else "")
+            why = ", ".join(sorted(set(map(str, reasons))))
             out.append(f"{' / '.join(map(str, key))}: fails at 100 % strength in {len(grp) - ok} of {len(grp)} "
-                       f"seeds ({', '.join(sorted(set(reasons)))}; survived {int(frames.min())}-{int(frames.max())} "
-                       f"of {int(grp['clip_frames'].max())} frames): the motion fails without any deficit, so "
-                       f"its tolerated level says nothing about the weakness; shorten the episode or fix the "
-                       f"baseline first")
+                       f"seeds ({why}{alive}): the motion fails without any deficit, so its tolerated level "
+                       f"says nothing about the weakness; shorten the episode or fix the baseline first")
     return out
 
 
