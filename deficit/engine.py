@@ -85,12 +85,7 @@ class MuscleSim:
         pos, quat = frames if frames is not None else self.link_pos_quat()
         a = self.activation.step(excitation, self.timestep_s)
         tau, st = self.muscles.step_fast(pos, quat, a, self.timestep_s)
-        self.io.apply_torques(tau)
-        self.p.stepSimulation()
-        self.time_s += self.timestep_s
-        self.last_torque = tau
-        self.last_state = st
-        return tau
+        return self._apply_and_step(tau, st)
 
     def step_with_moment_arms(self, excitation: np.ndarray, G: np.ndarray, state) -> np.ndarray:
         """`step` for a caller that already evaluated the muscles at the current state (moment arms
@@ -101,6 +96,10 @@ class MuscleSim:
         state.force_n = f
         tau = G @ f
         self.muscles._prev_lbar = state.lbar  # the l̄ history, as `MuscleLayer.step_fast` keeps it
+        return self._apply_and_step(tau, state)
+
+    def _apply_and_step(self, tau: np.ndarray, state) -> np.ndarray:
+        """Apply the muscle torques (the only actuation), advance the physics one step, remember them."""
         self.io.apply_torques(tau)
         self.p.stepSimulation()
         self.time_s += self.timestep_s

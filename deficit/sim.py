@@ -3,8 +3,8 @@
     run_episode(config) -> EpisodeResult
 
 Per physics step (240 Hz; a MASS model at its metadata.txt's sim_hz, MASS's 600 Hz): the trajectory
-layer gives desired joint torques; every `coordinator_every` steps the coordinator turns them into target activations using the current
-moment arms and force capacities (which carry the strength scales); activation dynamics and the
+layer gives desired joint torques; every `coordinator_every` steps the coordinator turns them into
+target activations using the current moment arms and force capacities (which carry the strength scales); activation dynamics and the
 Hill-type muscles produce the torques that PyBullet integrates. The recorder checks, at the
 recording rate (30 Hz, the clips' frame rate), survival (no body but the feet on the ground,
 pelvis above `fall_height_m`, finite state) and achievement (end effectors relative to the pelvis
@@ -19,6 +19,7 @@ import numpy as np
 
 from .engine import MuscleSim
 from .model import load_character
+from .model.humanoid import SIM_HZ_RANGE, STANDING_PELVIS_M
 from .model.kinematics import forward_kinematics, quat_to_matrix
 from .results import EpisodeConfig, EpisodeResult, EpisodeTraces, group_activation_from_traces
 
@@ -31,7 +32,6 @@ MIN_FLIGHT_S = 0.05  # a hop counts when both feet are off the ground at least t
 # first-order dynamics (Thelen 2003, 10/40 ms) the stiff stable-PD walk layer falls within 0.1 s
 # (measured); options={"activation_dynamics": "first_order"} or {"fatigue": True} select them.
 DEFAULT_ACTIVATION_DYNAMICS = "none"  # faster than this = the simulation diverged
-HUMANOID_PELVIS_M = 0.889540  # the humanoid's standing pelvis height; other characters scale the fall height
 
 
 def _yaw(quat) -> float:
@@ -70,7 +70,8 @@ class Recorder:
         self.track_err: list[float] = []
         self.ee_dev: list[float] = []
         self.pelvis_dev: list[float] = []
-        default = DEFAULT_FALL_HEIGHT_M if rig.name == "humanoid" else DEFAULT_FALL_HEIGHT_M * rig.pelvis_height_m / HUMANOID_PELVIS_M
+        # scaled by the character's standing pelvis height (the humanoid's ratio is exactly 1)
+        default = DEFAULT_FALL_HEIGHT_M * (rig.pelvis_height_m / STANDING_PELVIS_M)
         self.fall_height_m = config.fall_height_m if config.fall_height_m is not None else default
 
     def check_survival(self, state) -> str:
@@ -160,8 +161,9 @@ def run_episode(config: EpisodeConfig, *, traces: bool = True, frame_callback=No
     policy = build_policy(config, character)
     layer, coordinator = policy.layer, policy.coordinator
     hz = config.options.get("sim_hz")  # physics rate override; default: the character's (Character.sim_hz)
-    if hz is not None and not (isinstance(hz, (int, float)) and 60 <= hz <= 10000):
-        raise ValueError(f"option sim_hz={hz!r}: expected a physics rate in Hz between 60 and 10000")
+    lo, hi = SIM_HZ_RANGE
+    if hz is not None and not (isinstance(hz, (int, float)) and lo <= hz <= hi):
+        raise ValueError(f"option sim_hz={hz!r}: expected a physics rate in Hz between {lo:g} and {hi:g}")
     sim = MuscleSim(character, timestep_s=None if hz is None else 1.0 / float(hz),
                     fatigue=bool(config.options.get("fatigue", False)),
                     keep_passive=config.keep_passive_force,

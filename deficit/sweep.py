@@ -617,11 +617,11 @@ def _motion_files(motion: str, pkg: Path, character=None) -> list[str]:
 
 def _default_policy_files(motion: str, pkg: Path, character=None) -> list[str]:
     """The checkpoint an episode without --policy loads (none: a policy built in code)."""
-    if character is not None and getattr(character, "source", None) is not None:
-        return []  # imported models: the tracking policy is built in code from the clip
     with contextlib.suppress(Exception):
-        from .control.policy import builtin_policy_path, motion_source
+        from .control.policy import builtin_policy_path, imported_model, motion_source
 
+        if imported_model(character) is not None:
+            return []  # imported models: the tracking policy is built in code from the clip
         mid = motion_source(motion)[0]
         p = builtin_policy_path(mid)
         files = [str(p)] if p.is_file() else []

@@ -54,7 +54,8 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def _mass_model(character):
+def imported_model(character):
+    """The importer's model of a character (a MassModel for mass:PATH), None for the built-in humanoid."""
     return getattr(character, "source", None) if character is not None else None
 
 
@@ -62,7 +63,7 @@ def motion_source(motion: str, character: Character | None = None) -> tuple[str,
     """(motion id, path of the file that defines it) for a built-in name or a path.
 
     For an imported MASS model a name is one of its own clips (<model dir>/motion/NAME.bvh)."""
-    if _mass_model(character) is not None:
+    if imported_model(character) is not None:
         from ..motion.mass_clips import resolve_mass_motion
 
         path = resolve_mass_motion(character.source, motion)
@@ -84,7 +85,7 @@ def motion_source(motion: str, character: Character | None = None) -> tuple[str,
 
 def load_reference(motion: str, character: Character | None = None):
     """The clip as a ReferenceTrajectory on the character's own joints."""
-    if _mass_model(character) is not None:
+    if imported_model(character) is not None:
         from ..motion.mass_clips import load_mass_motion
 
         return load_mass_motion(character.source, motion)
@@ -95,7 +96,7 @@ def load_reference(motion: str, character: Character | None = None):
 
 def make_layer(kind: str, motion: str, config: dict, character: Character | None = None):
     if kind == "deepmimic_walk":
-        if _mass_model(character) is not None:
+        if imported_model(character) is not None:
             raise PolicyError(f"the DeepMimic walk layer drives only the built-in humanoid, not {character.name!r}")
         from .deepmimic import DeepMimicWalkLayer
 
@@ -105,7 +106,7 @@ def make_layer(kind: str, motion: str, config: dict, character: Character | None
         from .wholebody import WholeBodyLayer
 
         cls = TrackingLayer if kind == "tracking" else WholeBodyLayer
-        mass = _mass_model(character) is not None
+        mass = imported_model(character) is not None
         return cls(load_reference(motion, character), character=character if mass else None, **config)
     raise PolicyError(f"unknown trajectory layer kind {kind!r} (expected deepmimic_walk, tracking or whole_body)")
 
@@ -134,7 +135,7 @@ def default_policy(motion: str, character: Character, coordinator: str | None = 
     (e.g. "whole_body", the inverse-dynamics walking layer: longer MASS walks torque-only, shorter
     through MASS's muscles, README "The Lee 2019 model")."""
     mid, src = motion_source(motion, character)
-    kind = layer or ("deepmimic_walk" if mid == "walk" and _mass_model(character) is None else "tracking")
+    kind = layer or ("deepmimic_walk" if mid == "walk" and imported_model(character) is None else "tracking")
     if kind not in LAYER_KINDS:
         raise PolicyError(f"unknown trajectory layer {kind!r}; valid: {', '.join(LAYER_KINDS)}")
     # walk: mass matrix and bias forces of the stable PD every 2nd step (120 Hz): measured torque-only
@@ -224,7 +225,7 @@ def load_policy(path: str | None, motion: str, character: Character, options: di
     if path is None:
         mid, _ = motion_source(motion, character)
         cand = builtin_policy_path(mid)
-        if _mass_model(character) is None and mid in BUILTIN_MOTIONS and cand.exists():
+        if imported_model(character) is None and mid in BUILTIN_MOTIONS and cand.exists():
             path = str(cand)
         else:
             return default_policy(motion, character, options.get("coordinator"), options.get("layer"))

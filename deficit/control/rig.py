@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from deficit.model.humanoid import FOOT_BODIES, SOLE_HALF_M, SOLE_POINT_M, HumanoidSpec
+from deficit.model.humanoid import FOOT_BODIES, SOLE_HALF_M, SOLE_POINT_M, STANDING_PELVIS_M, HumanoidSpec
 
 # DeepMimic's PD gains for the humanoid (humanoid3d character file), per joint class
 KP = {"chest": 1000, "neck": 100, "hip": 500, "knee": 500, "ankle": 400, "shoulder": 400, "elbow": 300}
@@ -108,7 +108,7 @@ def humanoid_rig(spec: HumanoidSpec) -> Rig:
         trunk_bodies=("root", "chest", "neck"),
         end_effectors=("right_wrist", "left_wrist", "right_ankle", "left_ankle", "neck"),
         sole_point=SOLE_POINT_M.copy(), sole_half=SOLE_HALF_M.copy(),
-        leg_length_m=0.85, gain_class=gain_class, pelvis_height_m=0.889540,
+        leg_length_m=0.85, gain_class=gain_class, pelvis_height_m=STANDING_PELVIS_M,
     )
     rig.kp, rig.kd = _gains(spec, gain_class, 1.0)
     return rig

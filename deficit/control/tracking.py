@@ -520,18 +520,18 @@ class TrackingLayer:
         ax, org = F.dof_axes()
         csub = F.subtree_com()
         My = self._yaw_moment(F, v, c, ref, i) if pr["yaw_gain"] > 0.0 else 0.0
-        couple = np.zeros(3)
+        couple = Ty = None
         if My != 0.0 and len(stance) == 2:
             # double support: the yaw moment from a pair of opposite horizontal forces at the two soles,
             # f at the right and -f at the left: ((p_r - p_l) x f)_y = My for f = My/|d|^2 (d_z, 0, -d_x)
             d = soles["right"] - soles["left"]
             d[1] = 0.0
             couple = My / max(float(d @ d), 1e-4) * np.array([d[2], 0.0, -d[0]])
-            My = 0.0
-        # single support: through the stance ankle, which MASS's muscles turn about its long axis with
-        # only 5-20 N·m (measured), so capped
-        cap = pr["yaw_max_nm_per_kg"] * m
-        Ty = np.array([0.0, float(np.clip(My, -cap, cap)), 0.0])
+        elif My != 0.0:
+            # single support: through the stance ankle, which MASS's muscles turn about its long axis
+            # with only 5-20 N·m (measured), so capped
+            cap = pr["yaw_max_nm_per_kg"] * m
+            Ty = np.array([0.0, float(np.clip(My, -cap, cap)), 0.0])
         for s in stance:
             share = shares[s]
             Fi = share * Fc
@@ -546,12 +546,12 @@ class TrackingLayer:
             # pelvis torque through this hip (hip torque acts on the pelvis with opposite sign)
             hs = self.hip_dofs[s]
             t_leg[:3] += -(ax[hs] @ (share * T))
-            if Ty[1] != 0.0:  # a world yaw torque on the body through the whole chain, foot to pelvis
+            if Ty is not None:  # a world yaw torque on the body through the whole chain, foot to pelvis
                 t_leg += -(ax[6 + dofs] @ Ty)
             # clamp the ankle torque so its centre of pressure stays on the sole
             t_leg[-3:] = self._clamp_ankle(F, s, t_leg[-3:], Fi, soles[s], dcop)
             tau[dofs] += t_leg
-            if couple.any():
+            if couple is not None:
                 # ground force +-couple at this sole: the leg pushes its sole the other way (pelvis-rooted
                 # sole Jacobian: hip flexion/extension and ab/adduction make the yaw moment, not the ankle)
                 g = couple if s == "right" else -couple

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .humanoid import DEFAULT_SIM_HZ, HumanoidSpec, humanoid_spec, load_humanoid
+from .humanoid import DEFAULT_SIM_HZ, STANDING_PELVIS_M, HumanoidSpec, humanoid_spec, load_humanoid
 from .muscleset import MuscleSetFile, load_muscle_file
 
 BUILTIN_CHARACTERS = ("humanoid",)
-DEFAULT_BASE_POS = (0.0, 0.889540, 0.0)  # the humanoid's (DeepMimic's) initial base position
+DEFAULT_BASE_POS = (0.0, STANDING_PELVIS_M, 0.0)  # the humanoid's (DeepMimic's) initial base position
 
 
 def asset_path(name: str) -> Path:

@@ -25,6 +25,8 @@ GLOBAL_SCALING = 0.25  # DeepMimic loads humanoid.urdf at quarter scale
 GRAVITY_MPS2 = 9.81
 DEFAULT_SIM_HZ = 240.0  # DeepMimic's simulation rate (characters may set their own: Character.sim_hz)
 DEFAULT_TIMESTEP_S = 1.0 / DEFAULT_SIM_HZ
+SIM_HZ_RANGE = (60.0, 10000.0)  # physics rates a character or an episode may ask for
+STANDING_PELVIS_M = 0.889540  # the humanoid's (DeepMimic's) base height standing, feet on the ground
 DEFAULT_SOLVER_ITERATIONS = 10  # as DeepMimic sets; PyBullet's default 50 halves speed
 
 URDF_RELPATH = "humanoid/humanoid.urdf"
@@ -195,7 +197,7 @@ def make_world(p, timestep_s: float = DEFAULT_TIMESTEP_S, solver_iterations: int
     return plane
 
 
-def load_humanoid(p, base_pos=(0.0, 0.889540, 0.0), base_quat=(0, 0, 0, 1)) -> int:
+def load_humanoid(p, base_pos=(0.0, STANDING_PELVIS_M, 0.0), base_quat=(0, 0, 0, 1)) -> int:
     """Load the humanoid with every joint motor disabled (muscles are the only actuators)."""
     flags = p.URDF_MAINTAIN_LINK_ORDER | p.URDF_USE_SELF_COLLISION_EXCLUDE_ALL_PARENTS
     body = p.loadURDF(

@@ -56,7 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .humanoid import DEFAULT_SIM_HZ, LINK_FRICTION, BodySpec, HumanoidSpec, JointSpec, disable_motors, dof_names_of
+from .humanoid import DEFAULT_SIM_HZ, LINK_FRICTION, SIM_HZ_RANGE, BodySpec, HumanoidSpec, JointSpec, disable_motors, dof_names_of
 from .muscleset import MuscleDef, MuscleSetFile
 
 LBS_RADIUS_M = 0.08  # MASS: intermediate waypoints closer than this to a joint origin are blended
@@ -213,9 +213,10 @@ def read_sim_hz(meta: Path) -> float:
                 hz = float(t[1]) if len(t) >= 2 else float("nan")
             except ValueError:
                 hz = float("nan")
-            if not (np.isfinite(hz) and 60.0 <= hz <= 10000.0):
-                raise MassFormatError(f"{meta}:{lineno}: sim_hz {' '.join(t[1:]) or '(missing)'!s}: "
-                                      f"expected a physics rate in Hz between 60 and 10000")
+            lo, hi = SIM_HZ_RANGE
+            if not (np.isfinite(hz) and lo <= hz <= hi):
+                raise MassFormatError(f"{meta}:{lineno}: sim_hz {' '.join(t[1:]) or '(missing)'}: "
+                                      f"expected a physics rate in Hz between {lo:g} and {hi:g}")
             return hz
     return DEFAULT_SIM_HZ
 

@@ -30,7 +30,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from deficit.control.kinematics import GRAVITY, Kinematics, quat_to_rotvec, rotvec_to_quat
-from deficit.model.humanoid import SOLE_POINT_M as SOLE_POINT  # noqa: F401 (middle of the sole, foot frame)
+from deficit.model.humanoid import SOLE_POINT_M as SOLE_POINT  # middle of the sole, foot frame
 from deficit.model.humanoid import humanoid_spec
 from deficit.motion.trajectory import ReferenceTrajectory, quat_slerp
 

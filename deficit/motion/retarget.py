@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..model.humanoid import FOOT_BODIES, SOLE_HALF_M, SOLE_POINT_M, humanoid_spec
+from ..model.humanoid import FOOT_BODIES, SOLE_HALF_M, SOLE_POINT_M, STANDING_PELVIS_M, humanoid_spec
 from .bvh import Bvh, BvhJoint, write_bvh
 from .presets import (
     HUMANOID_JOINTS, PRESETS, ROLES, MappingError, detect_preset, missing_roles,
@@ -59,7 +59,7 @@ HINGES = ("right_knee", "left_knee", "right_elbow", "left_elbow")
 # humanoid skeleton BVH conventions
 ROOT_ROTATION_ORDER = ("Yrotation", "Zrotation", "Xrotation")  # yaw outermost: no gimbal lock when turning
 JOINT_ROTATION_ORDER = ("Zrotation", "Yrotation", "Xrotation")  # twist (Y) in the middle
-DEFAULT_ROOT_OFFSET_M = np.array([0.0, 0.889540, 0.0])
+DEFAULT_ROOT_OFFSET_M = np.array([0.0, STANDING_PELVIS_M, 0.0])
 HEAD_TOP_M = np.array([0.0, 0.2775, 0.0])  # neck sphere centre 0.175 + radius 0.1025
 TOE_M = np.array([0.1335, -0.05, 0.0])  # front of the sole
 # sole corners in the ankle (foot) frame
