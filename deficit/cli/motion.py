@@ -15,8 +15,8 @@ _FILE_HELP = "A .bvh file, or a built-in clip name (walk, balance, jumping_jack)
 
 
 def _fail(msg: str) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(code=2)
+    from ._common import fail  # one home for CLI failure messages (markup-free)
+    fail(msg)
 
 
 def _guard(fn):

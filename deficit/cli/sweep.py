@@ -92,8 +92,8 @@ def sweep(
     out_console = err_console if json_out else Console()
 
     def fail(msg: str, code: int = 2):
-        err_console.print(f"[bold red]error:[/] {msg}", highlight=False, markup=True, soft_wrap=True)
-        raise typer.Exit(code)
+        from ._common import fail as _common_fail  # one home for CLI failure messages (markup-free)
+        _common_fail(msg, code)
 
     try:
         lv = None
