@@ -15,7 +15,7 @@ install:
 	  else echo "chromium not installed (needs root + apt-get): the browser test will skip"; fi; \
 	fi
 	@# compile the numba kernels once (cached beside the sources)
-	$(BIN)/python -c "import deficit._kernels as k; k.warmup()"
+	$(BIN)/python -m deficit.warmup
 
 test:
 	$(BIN)/python -m pytest -q

@@ -15,11 +15,11 @@ from ._quiet import import_pybullet, quiet_c_stdout
 pybullet = import_pybullet()
 from pybullet_utils.bullet_client import BulletClient  # noqa: E402
 
-from .fatigue import FirstOrderActivation, InstantActivation, ThreeCCrActivation
 from .model import Character
 from .model.humanoid import DEFAULT_SOLVER_ITERATIONS, make_world
 from .model.kinematics import link_frames_from_pybullet
 from .model.state import StateIO
+from .muscles.activation import make_activation
 
 
 class MuscleSim:
@@ -39,14 +39,7 @@ class MuscleSim:
         self.io = StateIO(self.p, self.body, self.spec)
         self.muscles = character.muscle_layer(keep_passive=keep_passive)
         M = self.muscles.M
-        if fatigue:
-            self.activation = ThreeCCrActivation(M)
-        elif activation_dynamics == "first_order":
-            self.activation = FirstOrderActivation(M)
-        elif activation_dynamics == "none":
-            self.activation = InstantActivation(M)
-        else:
-            raise ValueError(f"activation_dynamics must be first_order or none, got {activation_dynamics!r}")
+        self.activation = make_activation("3ccr" if fatigue else activation_dynamics, M)
         self.links = list(range(len(self.spec.joints)))
         self.last_torque = np.zeros(self.io.ndof)
         self.last_state = None

@@ -95,7 +95,7 @@ def test_network_learns_to_coordinate(character, layer):
 
 
 def test_active_set_agrees_with_projected_newton(layer, problem):
-    from deficit._kernels import active_set_ridge, bounded_ridge
+    from deficit.control.solvers import active_set_ridge, bounded_ridge
 
     G, cap, pas, rng = problem
     A = np.ascontiguousarray(G * cap)

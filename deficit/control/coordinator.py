@@ -7,7 +7,7 @@ the passive force; both already carry the strength scales s, which is how a weak
 shows up to a coordinator.
 
 `StaticOptimization` solves   min_a ½‖A a − (τ_des − τ_p)‖² + ½ ε ‖a‖²   s.t. 0 ≤ a ≤ 1
-exactly with a primal active-set method (deficit/_kernels.py: `active_set_ridge`): the free
+exactly with a primal active-set method (deficit/control/solvers.py: `active_set_ridge`): the free
 activations of a working set are solved in closed form, a_F = A_Fᵀ (A_F A_Fᵀ + ε I)⁻¹ r, an
 ndof×ndof system however many muscles there are; warm-started from the previous step's solution.
 On 480 consecutive walk steps: 0.58 ms per solve and a lower objective than 100 iterations of
@@ -53,7 +53,7 @@ class StaticOptimization:
 
         lower/upper (M,): the activations reachable this step (activation dynamics); default [0, 1].
         """
-        from .._kernels import active_set_ridge
+        from .solvers import active_set_ridge
 
         sw = np.sqrt(self.w)
         A = np.ascontiguousarray((G * capacity[None, :]) * sw[:, None])

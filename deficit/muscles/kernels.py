@@ -1,6 +1,6 @@
 """Compiled (numba) kernels of the muscle layer's per-step evaluation.
 
-They compute exactly what the numpy reference in deficit/muscles.py computes (tests compare them)
+They compute exactly what the numpy reference in deficit/muscles/routing.py and hill.py computes (tests compare them)
 in one pass without temporaries: link rotations from quaternions, LBS anchors, segment directions,
 Hill-type forces, and the joint torques of the segment forces.
 """
@@ -9,9 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-KPE = 4.0
-E0 = 0.6
-FV_VMAX = 10.0
+from .hill import E0, FV_VMAX, KPE, PE_NORM  # the only home of the curve constants (globals: compile-time constants)
 
 
 @njit(cache=True, fastmath=False)
@@ -178,7 +176,6 @@ def muscle_step(link_pos, link_quat, activation, prev_lbar, has_prev, dt,
     force = np.empty(M)
     cap = np.empty(M)
     pas = np.empty(M)
-    pe_norm = 1.0 / (np.exp(KPE) - 1.0)
     for m in range(M):
         lb = (length[m] * inv_rest[m] - l_tnorm[m]) * inv_mtnorm[m]
         lbar[m] = lb
@@ -190,7 +187,7 @@ def muscle_step(link_pos, link_quat, activation, prev_lbar, has_prev, dt,
         if fv_on:
             c *= _fv(lbar_dot[m])
         x = d if d > 0.0 else 0.0
-        pe = (np.exp(x * (KPE / E0)) - 1.0) * pe_norm
+        pe = (np.exp(x * (KPE / E0)) - 1.0) * PE_NORM
         pas[m] = (f0[m] if keep_passive else fs) * pe
         cap[m] = c
         force[m] = activation[m] * c + pas[m]
@@ -236,195 +233,3 @@ def moment_arms(link_pos, link_quat, pt_link, pt_local, pt_anchor, pt_w, n_ancho
             _project_joint(G, m, j, sm0, sm1, sm2, sf0, sf1, sf2, link_pos, R, joint_link, joint_dof, joint_sph,
                            rev_axis)
     return G, length
-
-
-@njit(cache=True)
-def bounded_ridge(A, b, eps, lo, hi, a0, tol, max_iter):
-    """min ½|A a - b|² + ½ eps |a|²  s.t. lo <= a <= hi, by projected Newton (Bertsekas 1982).
-
-    Newton directions on the free variables through the Woodbury identity (an n×n solve, n = rows of A).
-    Returns (a, iterations).
-    """
-    n, M = A.shape
-    a = np.minimum(np.maximum(a0, lo), hi)
-    r = A @ a - b
-    f = 0.5 * (r @ r) + 0.5 * eps * (a @ a)
-    hdiag = np.empty(M)
-    for j in range(M):
-        s = eps
-        for i in range(n):
-            s += A[i, j] * A[i, j]
-        hdiag[j] = s
-    bmax = 0.0
-    for i in range(n):
-        if abs(b[i]) > bmax:
-            bmax = abs(b[i])
-    it = 0
-    d = np.empty(M)
-    free = np.empty(M, dtype=np.bool_)
-    for it in range(1, max_iter + 1):
-        g = A.T @ r + eps * a
-        pgmax = 0.0
-        for j in range(M):
-            gj = g[j]
-            if a[j] <= lo[j]:
-                gj = min(gj, 0.0)
-            elif a[j] >= hi[j]:
-                gj = max(gj, 0.0)
-            if abs(gj) > pgmax:
-                pgmax = abs(gj)
-        if pgmax < tol * (1.0 + bmax):
-            break
-        delta = min(1e-3, pgmax)
-        nf = 0
-        for j in range(M):
-            act = ((a[j] <= lo[j] + delta) and g[j] > 0.0) or ((a[j] >= hi[j] - delta) and g[j] < 0.0)
-            free[j] = not act
-            if act:
-                d[j] = -g[j] / hdiag[j]
-            else:
-                nf += 1
-        if nf > 0:
-            idx = np.empty(nf, dtype=np.int64)
-            k = 0
-            for j in range(M):
-                if free[j]:
-                    idx[k] = j
-                    k += 1
-            Af = np.empty((n, nf))
-            gf = np.empty(nf)
-            for k in range(nf):
-                Af[:, k] = A[:, idx[k]]
-                gf[k] = g[idx[k]]
-            K = Af @ Af.T
-            for i in range(n):
-                K[i, i] += eps
-            z = np.linalg.solve(K, Af @ gf)
-            df = -(gf - Af.T @ z) / eps
-            for k in range(nf):
-                d[idx[k]] = df[k]
-        t = 1.0
-        while True:
-            a_new = np.minimum(np.maximum(a + t * d, lo), hi)
-            r_new = A @ a_new - b
-            f_new = 0.5 * (r_new @ r_new) + 0.5 * eps * (a_new @ a_new)
-            if f_new <= f + 1e-4 * (g @ (a_new - a)) or t < 1e-8:
-                break
-            t *= 0.5
-        dec = f - f_new
-        a, r, f = a_new, r_new, f_new
-        if dec <= 1e-9 * (1.0 + f):
-            break
-    return a, it
-
-
-def warmup() -> None:
-    """Compile (or load from numba's on-disk cache) every kernel once, in this process.
-
-    Called by `make install` and by the sweep before it starts workers, so parallel workers find the
-    cache ready instead of compiling (and writing the cache) at the same time.
-    """
-    from .control.coordinator import StaticOptimization
-    from .model import load_character
-
-    ch = load_character("humanoid")
-    layer = ch.muscle_layer()
-    pos = np.zeros((len(ch.spec.joints), 3))
-    quat = np.tile([0.0, 0.0, 0.0, 1.0], (len(ch.spec.joints), 1))
-    layer.step_fast(pos, quat, np.zeros(layer.M), 1 / 240)
-    G, length = layer.moment_arms_fast(pos, quat)
-    st = layer.muscle_state(length, 0.0)
-    StaticOptimization(layer.ndof, layer.M).solve(np.zeros(layer.ndof), G, st.active_capacity_n, st.passive_n)
-    bounded_ridge(np.ones((2, 3)), np.ones(2), 1e-3, np.zeros(3), np.ones(3), np.zeros(3), 1e-7, 5)
-
-
-@njit(cache=True)
-def active_set_ridge(A, b, eps, lo, hi, a0, tol, max_iter):
-    """min ½|A a - b|² + ½ eps |a|²  s.t. lo <= a <= hi by a primal active-set method.
-
-    Warm-started from a0 (its variables at a bound form the initial working set), so consecutive
-    steps, whose optimal sets differ by a few muscles, take a few iterations. Each iteration solves
-    the free variables exactly: a_F = A_Fᵀ (A_F A_Fᵀ + eps I)⁻¹ (b - A_B a_B), an n×n system.
-    Returns (a, iterations).
-    """
-    n, M = A.shape
-    a = np.minimum(np.maximum(a0, lo), hi)
-    state = np.zeros(M, dtype=np.int64)  # 0 free, -1 at lower, +1 at upper bound
-    for j in range(M):
-        if a[j] <= lo[j] + 1e-12:
-            state[j] = -1
-            a[j] = lo[j]
-        elif a[j] >= hi[j] - 1e-12:
-            state[j] = 1
-            a[j] = hi[j]
-    bmax = 1.0
-    for i in range(n):
-        bmax = max(bmax, abs(b[i]))
-    it = 0
-    for it in range(1, max_iter + 1):
-        nf = 0
-        for j in range(M):
-            if state[j] == 0:
-                nf += 1
-        idx = np.empty(nf, dtype=np.int64)
-        k = 0
-        r = b.copy()
-        for j in range(M):
-            if state[j] == 0:
-                idx[k] = j
-                k += 1
-            else:
-                for i in range(n):
-                    r[i] -= A[i, j] * a[j]
-        K = np.zeros((n, n))
-        for kk in range(nf):
-            j = idx[kk]
-            for i in range(n):
-                aij = A[i, j]
-                if aij != 0.0:
-                    for i2 in range(n):
-                        K[i, i2] += aij * A[i2, j]
-        for i in range(n):
-            K[i, i] += eps
-        z = np.linalg.solve(K, r)
-        # candidate free values and the longest feasible step towards them
-        t = 1.0
-        cand = np.empty(nf)
-        for kk in range(nf):
-            j = idx[kk]
-            v = 0.0
-            for i in range(n):
-                v += A[i, j] * z[i]
-            cand[kk] = v
-            d = v - a[j]
-            if v < lo[j] and d < 0.0:
-                t = min(t, (lo[j] - a[j]) / d)
-            elif v > hi[j] and d > 0.0:
-                t = min(t, (hi[j] - a[j]) / d)
-        if t < 1.0:
-            for kk in range(nf):
-                j = idx[kk]
-                a[j] = a[j] + t * (cand[kk] - a[j])
-                if a[j] <= lo[j] + 1e-12 and cand[kk] < lo[j]:
-                    a[j] = lo[j]
-                    state[j] = -1
-                elif a[j] >= hi[j] - 1e-12 and cand[kk] > hi[j]:
-                    a[j] = hi[j]
-                    state[j] = 1
-            continue
-        for kk in range(nf):
-            a[idx[kk]] = cand[kk]
-        # multipliers of the bound variables: release those with the wrong sign
-        res = A @ a - b
-        released = 0
-        for j in range(M):
-            if state[j] != 0:
-                g = eps * a[j]
-                for i in range(n):
-                    g += A[i, j] * res[i]
-                if (state[j] == -1 and g < -tol * bmax) or (state[j] == 1 and g > tol * bmax):
-                    state[j] = 0
-                    released += 1
-        if released == 0:
-            break
-    return a, it

@@ -21,39 +21,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .model.humanoid import HumanoidSpec
-from .model.kinematics import forward_kinematics, rest_pose
-from .model.muscleset import MuscleSetFile
+from ..model.humanoid import HumanoidSpec
+from ..model.kinematics import forward_kinematics, rest_pose
+from ..model.muscleset import MuscleSetFile
+from .hill import force_length_active, force_length_passive, force_velocity
 
 LBS_RADIUS_M = 0.08  # Lee et al. 2019: intermediate waypoints this close to a joint are blended
-KPE = 4.0  # passive force-length shape (Thelen 2003 / MASS)
-E0 = 0.6  # passive strain at f0
-FV_VMAX = 10.0  # max shortening velocity, l̄ per second (eq. 25)
-
-
-def force_length_active(lbar: np.ndarray) -> np.ndarray:
-    """Normalized active force-length curve f_l(l̄) = exp(-(l̄-1)²/0.5) (eq. 25)."""
-    return np.exp(-((lbar - 1.0) ** 2) / 0.5)
-
-
-def force_velocity(lbar_dot: np.ndarray) -> np.ndarray:
-    """Normalized force-velocity curve f_v(l̄') (eq. 25); l̄' in 1/s, >0 lengthening."""
-    v = np.clip(np.asarray(lbar_dot, dtype=float), -FV_VMAX, None)
-    vs = np.minimum(v, 0.0)
-    out = (-FV_VMAX - vs) / (-FV_VMAX + 5.0 * vs)
-    pos = v > 0.0
-    if pos.any():
-        vp = v[pos]
-        out[pos] = 1.5 + 0.5 * (-FV_VMAX + vp) / (37.8 * vp + FV_VMAX)
-    return out
-
-
-def force_length_passive(lbar: np.ndarray) -> np.ndarray:
-    """Normalized passive force (exp(kPE (l̄-1)/e0) - 1) / (exp(kPE) - 1) for l̄ > 1, else 0."""
-    x = np.maximum(lbar - 1.0, 0.0)
-    return (np.exp(KPE * x / E0) - 1.0) / (np.exp(KPE) - 1.0)
-
-
 @dataclass
 class MuscleState:
     """Per-step muscle quantities, shapes (M,)."""
@@ -194,12 +167,11 @@ class MuscleLayer:
         self.sph_dofs = np.array(sph_dofs)
         self.rev_dofs = np.array(rev_dofs)
         self._T = np.empty((nl, 4, 3))
-        self._pe_norm = 1.0 / (np.exp(KPE) - 1.0)
         self._inv_mtnorm = 1.0 / self.l_mtnorm
         self.rest_length_m = self.lengths(rest_pos, rest_rot)
         self._inv_rest = 1.0 / self.rest_length_m
         self._prev_lbar: np.ndarray | None = None
-        # arrays for the compiled kernel (deficit/_kernels.py)
+        # arrays for the compiled kernel (deficit/muscles/kernels.py)
         jd, k = [], 0
         for j in self.joints:
             jd.append(k)
@@ -260,14 +232,11 @@ class MuscleLayer:
             lbar_dot = np.zeros_like(lbar)
         else:
             lbar_dot = (lbar - self._prev_lbar) / dt_s
-        d = lbar - 1.0
-        fl = np.exp(d * d * -2.0)
         f0s = self.f0 * self.strength
-        active = f0s * fl
+        active = f0s * force_length_active(lbar)
         if self.force_velocity_on:
             active *= force_velocity(lbar_dot)
-        x = np.maximum(d, 0.0)
-        passive = (self.f0 if self.keep_passive else f0s) * ((np.exp(x * (KPE / E0)) - 1.0) * self._pe_norm)
+        passive = (self.f0 if self.keep_passive else f0s) * force_length_passive(lbar)
         return MuscleState(length_m, lbar, lbar_dot, np.zeros_like(lbar), active, passive)
 
     def _link_wrench_to_dofs(self, Q: np.ndarray, link_pos, link_rot) -> np.ndarray:
@@ -309,7 +278,7 @@ class MuscleLayer:
 
     def step_fast(self, link_pos: np.ndarray, link_quat: np.ndarray, activation: np.ndarray, dt_s: float):
         """`step` from link quaternions, compiled: same numbers as the numpy reference."""
-        from ._kernels import muscle_step
+        from .kernels import muscle_step
 
         has_prev = self._prev_lbar is not None
         prev = self._prev_lbar if has_prev else self._inv_rest
@@ -326,7 +295,7 @@ class MuscleLayer:
 
     def moment_arms_fast(self, link_pos: np.ndarray, link_quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """`moment_arms` from link quaternions, compiled."""
-        from ._kernels import moment_arms
+        from .kernels import moment_arms
 
         sf, st_, sm = self._k_seg
         return moment_arms(np.ascontiguousarray(link_pos, dtype=float), np.ascontiguousarray(link_quat, dtype=float),

@@ -125,3 +125,22 @@ class ThreeCCrActivation:
         self.MF = np.clip(self.MF + dt_s * dMF, 0.0, 1.0)
         self.MA = a_new
         return a_new
+
+
+# The registry of activation dynamics: a new model is one class with reset/bounds/excitation_for/step
+# and one line here; `MuscleSim(activation_dynamics=...)`, the episode option `activation_dynamics`
+# and `fatigue: true` (= "3ccr") look it up.
+ACTIVATION_DYNAMICS: dict[str, type] = {
+    "none": InstantActivation,
+    "first_order": FirstOrderActivation,
+    "3ccr": ThreeCCrActivation,
+}
+
+
+def make_activation(kind: str, n_muscles: int):
+    """The activation dynamics `kind` for `n_muscles` muscles; unknown kinds list the valid ones."""
+    try:
+        cls = ACTIVATION_DYNAMICS[kind]
+    except KeyError:
+        raise ValueError(f"activation_dynamics must be one of {', '.join(ACTIVATION_DYNAMICS)}, got {kind!r}") from None
+    return cls(n_muscles)
