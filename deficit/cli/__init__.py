@@ -49,5 +49,10 @@ def _mount() -> None:
 _mount()
 
 
-def main() -> None:  # console-script entry point
-    app()
+def main(args: list[str] | None = None) -> None:
+    """The console-script entry point: a user's error (a missing or unwritable file, a malformed
+    clip, config or checkpoint: see _common.is_expected_error) ends with one line on stderr and exit
+    code 2; any other exception is a bug and keeps its traceback."""
+    from ._common import run_guarded
+
+    run_guarded(app, args)

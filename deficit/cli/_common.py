@@ -70,7 +70,7 @@ def finite_number(value: float, flag: str, *, low: float | None = None, high: fl
         lo = "" if low is None else (f"> {low:g}" if low_open else f">= {low:g}")
         hi = "" if high is None else f"<= {high:g}"
         bounds = " and ".join(b for b in (lo, hi) if b)
-        fail(f"{flag} {value!r}: expected a finite {what}" + (f" {bounds}" if bounds else ""))
+        fail(f"{flag} {v:g}: expected a finite {what}" + (f" {bounds}" if bounds else ""))
     return v
 
 
