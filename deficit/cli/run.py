@@ -6,14 +6,13 @@ import math
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
-console = Console()
+from . import _common as C
+from ._common import fail
 
-
-def _fail(msg: str) -> None:
-    console.print(f"[red]error:[/red] {msg}")
-    raise typer.Exit(2)
+console = Console(emoji=False, highlight=False)
 
 
 def parse_strength(items: list[str], character) -> dict[str, float]:
@@ -42,19 +41,25 @@ def run(
     policy: str = typer.Option(None, "--policy", help="Policy checkpoint (default: the motion's built-in policy)."),
     strength: list[str] = typer.Option(None, "--strength", "-s",
                                        help="NAME=LEVEL (group, muscle or 'all'; NAME@left/right for one side); repeatable."),
-    seed: int = typer.Option(0, "--seed"),
-    duration: float = typer.Option(None, "--duration", help="Simulated seconds (default: walk 20 s, others clip + 1 s)."),
+    seed: int = typer.Option(0, "--seed", help="Random seed (an integer >= 0)."),
+    duration: float = typer.Option(None, "--duration",
+                                   help="Simulated seconds, > 0 (default: walk 20 s, others clip + 1 s)."),
     model: str = typer.Option("humanoid", "--model"),
     coordinator: str = typer.Option(None, "--coordinator", help="network | static_optimization (default: the policy's)."),
     layer: str = typer.Option(None, "--layer", help="Trajectory layer without --policy: deepmimic_walk | tracking | "
                                                     "whole_body (default: the motion's)."),
-    render: str = typer.Option(None, "--render", help="Also write an animated GIF of the episode."),
+    render: str = typer.Option(None, "--render", help="Also write an animated GIF of the episode (FILE.gif)."),
     json_out: bool = typer.Option(False, "--json", help="Print JSON."),
 ):
     """Run one episode and print its outcome.
 
     Example: deficit run --motion walk --strength gluteus_medius=0.6 --seed 1 --json
     """
+    C.integer(seed, "--seed", low=0)
+    duration = C.duration(duration)
+    if render:  # refused before the episode is simulated
+        C.output_file(render, "--render", suffixes=(".gif",), what="GIF file")
+
     from ..model import load_character
     from ..results import EpisodeConfig
     from ..sim import run_episode
@@ -69,13 +74,18 @@ def run(
                             target=",".join(s.split("=")[0] for s in (strength or [])), options=opts)
         res = run_episode(cfg, traces=True)
     except (KeyError, ValueError, FileNotFoundError, NotImplementedError) as e:
-        _fail(str(e).strip('"'))
+        fail(str(e).strip('"'))
     if render:
-        from ..report.render import render_episode_gif  # noqa: F401 (issue 6)
+        from ..report.render import RenderError, render_episode_gif
 
-        out = render_episode_gif(cfg, render)
+        try:
+            out = render_episode_gif(cfg, render)
+        except RenderError as e:
+            fail(f"--render {render}: {e}")
+        except OSError as e:
+            fail(f"--render {render}: {C.os_error_message(e)}")
         if not json_out:
-            console.print(f"wrote {out}")
+            C.say(f"wrote {out}")
     d = {
         "motion": motion, "seed": seed, "survived_frames": res.survived_frames, "clip_frames": res.clip_frames,
         "success": res.success, "survived": res.survived, "achieved": res.achieved, "fall_reason": res.fall_reason,
@@ -89,14 +99,14 @@ def run(
     if json_out:
         print(json.dumps(d, indent=1, default=float))
         return
-    console.print(f"[bold]{motion}[/bold] seed {seed}: survived {res.survived_frames}/{res.clip_frames} frames, "
+    console.print(f"[bold]{escape(motion)}[/bold] seed {seed}: survived {res.survived_frames}/{res.clip_frames} frames, "
                   f"success={res.success} (survived={res.survived}, achieved={res.achieved})"
-                  + (f", {res.fall_reason} at {res.fall_time_s:.2f} s" if res.fall_reason else ""))
+                  + (f", {escape(res.fall_reason)} at {res.fall_time_s:.2f} s" if res.fall_reason else ""))
     console.print(f"tracking error {res.tracking_error_rad:.3f} rad, torque shortfall {res.torque_shortfall:.3f}, "
                   f"effort {res.effort:.2f}, {res.sim_time_s / res.wall_time_s:.2f}x real time")
     t = Table("group", "mean activation", "peak activation")
     for g, v in sorted(res.group_activation.items()):
-        t.add_row(g, f"{v['mean']:.3f}", f"{v['peak']:.3f}")
+        t.add_row(escape(g), f"{v['mean']:.3f}", f"{v['peak']:.3f}")
     console.print(t)
 
 
@@ -117,7 +127,9 @@ def policy_info(file: str = typer.Argument(..., help="Checkpoint (.pt) or a buil
     try:
         ck = read_checkpoint(path)
     except (PolicyError, FileNotFoundError) as e:
-        _fail(str(e))
+        fail(str(e))
+    except IsADirectoryError:
+        fail(f"{path}: is a directory; expected a policy checkpoint (.pt)")
     meta = {k: v for k, v in ck.items() if k != "coordinator"}
     meta["coordinator"] = {k: v for k, v in ck["coordinator"].items() if k not in ("state_dict",)}
     meta["coordinator"]["config"] = {k: v for k, v in meta["coordinator"].get("config", {}).items() if k != "pairs"}
@@ -126,17 +138,17 @@ def policy_info(file: str = typer.Argument(..., help="Checkpoint (.pt) or a buil
         print(json.dumps(meta, indent=1, default=str))
         return
     for k, v in meta.items():
-        console.print(f"[bold]{k}[/bold]: {v}")
+        console.print(f"[bold]{escape(str(k))}[/bold]: {escape(str(v))}", soft_wrap=True)
 
 
 def train(
     motion: str = typer.Option(..., "--motion", "-m", help="walk | balance | jumping_jack | FILE.bvh"),
     out: str = typer.Option(None, "--out", "-o", help="Checkpoint to write (default: policies/<motion>.pt)."),
-    seconds: float = typer.Option(8.0, "--seconds", help="Seconds of rollouts per seed for the training states."),
-    seeds: int = typer.Option(2, "--seeds"),
-    epochs: int = typer.Option(300, "--epochs"),
-    batch: int = typer.Option(64, "--batch"),
-    seed: int = typer.Option(0, "--seed"),
+    seconds: float = typer.Option(8.0, "--seconds", help="Seconds of rollouts per seed for the training states (> 0)."),
+    seeds: int = typer.Option(2, "--seeds", help="Rollout seeds 0..N-1 (N >= 1)."),
+    epochs: int = typer.Option(300, "--epochs", help="Training epochs (>= 1)."),
+    batch: int = typer.Option(64, "--batch", help="Minibatch size (>= 1)."),
+    seed: int = typer.Option(0, "--seed", help="Training seed (an integer >= 0)."),
     model: str = typer.Option("humanoid", "--model", help="Character: humanoid or mass:PATH."),
     json_out: bool = typer.Option(False, "--json"),
 ):
@@ -152,12 +164,22 @@ def train(
     from ..control.train import collect_states, realization_error, train_network
     from ..model import load_character
 
+    seconds = C.duration(seconds, "--seconds")
+    C.integer(seeds, "--seeds", low=1)
+    C.integer(epochs, "--epochs", low=1)
+    C.integer(batch, "--batch", low=1)
+    C.integer(seed, "--seed", low=0)
+    if out:  # refused before the rollouts and the training
+        C.output_file(out, "--out", what="checkpoint file")
     try:
         ch = load_character(model)
         mid, _ = motion_source(motion, ch)
         pol = default_policy(motion, ch)
     except (FileNotFoundError, ValueError, KeyError) as e:
-        _fail(str(e))
+        fail(str(e))
+    dest = Path(out or f"policies/{mid}.pt")
+    if not out:
+        C.output_file(dest, "--out", what="checkpoint file")
     with Progress(console=console, transient=True) as prog:
         t1 = prog.add_task("rollouts", total=int(seconds * seeds) + 1)
         data = collect_states(pol.layer, ch, seconds, list(range(seeds)), progress=lambda: prog.advance(t1))
@@ -166,9 +188,11 @@ def train(
                                   progress=lambda e, l: prog.advance(t2))
     err_net = realization_error(net, ch, data)
     info["realization_error_network"] = err_net
-    dest = Path(out or f"policies/{mid}.pt")
     # static optimization stays the default coordinator; the trained network is the alternate
-    save_policy(dest, pol, ch, training=info, alternates={"network": net})
+    try:
+        save_policy(dest, pol, ch, training=info, alternates={"network": net})
+    except OSError as e:
+        fail(f"--out {dest}: {C.os_error_message(e)}")
     d = {"checkpoint": str(dest), "motion": mid, "samples": info["samples"], "train_time_s": info["train_time_s"],
          "final_loss": info["loss_history"][-1], "realization_error_network": err_net}
     if json_out:
@@ -181,7 +205,7 @@ bench_app = typer.Typer(help="Benchmarks.", no_args_is_help=True)
 
 
 @bench_app.command("baseline")
-def bench_baseline(seeds: int = typer.Option(10, "--seeds"),
+def bench_baseline(seeds: int = typer.Option(10, "--seeds", help="Seeds 0..N-1 per motion (N >= 1)."),
                    motions: list[str] = typer.Option(["walk", "balance", "jumping_jack"], "--motion"),
                    json_out: bool = typer.Option(False, "--json")):
     """At 100% strength, each clip over N seeds: successes and mean tracking error (issue 4 acceptance).
@@ -191,6 +215,7 @@ def bench_baseline(seeds: int = typer.Option(10, "--seeds"),
     from ..results import EpisodeConfig
     from ..sim import run_episode
 
+    C.integer(seeds, "--seeds", low=1)
     out = {"motions": {}}
     for m in motions:
         succ, errs, rows = 0, [], []
@@ -202,8 +227,8 @@ def bench_baseline(seeds: int = typer.Option(10, "--seeds"),
                          "clip_frames": r.clip_frames, "fall_reason": r.fall_reason,
                          "realtime_factor": r.sim_time_s / r.wall_time_s})
             if not json_out:
-                console.print(f"{m} seed {s}: success={r.success} frames {r.survived_frames}/{r.clip_frames} "
-                              f"{r.fall_reason}")
+                C.say(f"{m} seed {s}: success={r.success} frames {r.survived_frames}/{r.clip_frames} "
+                      f"{r.fall_reason}")
         out["motions"][m] = {"successes": succ, "seeds": seeds,
                              "mean_tracking_error_rad": float(sum(errs) / len(errs)), "episodes": rows}
     if json_out:
@@ -211,5 +236,5 @@ def bench_baseline(seeds: int = typer.Option(10, "--seeds"),
     else:
         t = Table("motion", "successes", "mean tracking error (rad)")
         for m, v in out["motions"].items():
-            t.add_row(m, f"{v['successes']}/{v['seeds']}", f"{v['mean_tracking_error_rad']:.3f}")
+            t.add_row(escape(m), f"{v['successes']}/{v['seeds']}", f"{v['mean_tracking_error_rad']:.3f}")
         console.print(t)
