@@ -5,10 +5,13 @@ import json
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
+from ._common import fail
+
 app = typer.Typer(help="Inspect and check a character's muscle model.", no_args_is_help=True)
-console = Console()
+console = Console(emoji=False, highlight=False)
 
 MODEL_HELP = "Character: 'humanoid' (built-in) or mass:PATH."
 
@@ -18,9 +21,10 @@ def _character(model: str):
 
     try:
         return load_character(model)
-    except (KeyError, NotImplementedError, FileNotFoundError, ValueError) as e:
-        console.print(f"[red]error:[/red] {e}")
-        raise typer.Exit(2)
+    except KeyError as e:
+        fail(e.args[0] if e.args else e)
+    except (NotImplementedError, FileNotFoundError, ValueError) as e:
+        fail(e)
 
 
 @app.command("info")
@@ -36,15 +40,16 @@ def info(model: str = typer.Option("humanoid", "--model", help=MODEL_HELP),
     if json_out:
         print(json.dumps(d, indent=1))
         return
-    console.print(f"[bold]{d['model']}[/bold]: {d['mass_kg']} kg, {len(d['bodies'])} bodies, "
+    console.print(f"[bold]{escape(str(d['model']))}[/bold]: {d['mass_kg']} kg, {len(d['bodies'])} bodies, "
                   f"{len(d['dofs'])} actuated DoFs, {len(d['muscles'])} muscles (f0 x {d['f0_scale']:.3f})")
     t = Table("muscle", "side", "f0 (N)", "anchors", "groups")
     for m in d["muscles"]:
-        t.add_row(m["name"], m["side"], f"{m['f0']:.1f}", str(m["anchors"]), ", ".join(m["groups"]))
+        t.add_row(escape(m["name"]), escape(m["side"]), f"{m['f0']:.1f}", str(m["anchors"]),
+                  escape(", ".join(m["groups"])))
     console.print(t)
     g = Table("group", "muscles")
     for name, members in d["groups"].items():
-        g.add_row(name, str(len(members)))
+        g.add_row(escape(name), str(len(members)))
     console.print(g)
 
 
@@ -64,7 +69,7 @@ def check(model: str = typer.Option("humanoid", "--model", help=MODEL_HELP),
         return
     t = Table("DoF", "max + (N·m)", "max - (N·m)", title="Full strength, full activation, rest pose")
     for dof, v in d["full_strength"].items():
-        t.add_row(dof, f"{v['positive']:.1f}", f"{v['negative']:.1f}")
+        t.add_row(escape(dof), f"{v['positive']:.1f}", f"{v['negative']:.1f}")
     console.print(t)
     g = Table("group", "primary DoF", "mean moment arm (cm)", "max torque at 60% / 20% (N·m)")
     for name, e in d["groups"].items():
@@ -74,5 +79,5 @@ def check(model: str = typer.Option("humanoid", "--model", help=MODEL_HELP),
         sgn = "negative" if sum(pa["moment_arms_m"].values()) < 0 else "positive"
         l60 = e["levels"]["0.6"][dof][sgn]
         l20 = e["levels"]["0.2"][dof][sgn]
-        g.add_row(name, dof, "" if mm is None else f"{100 * mm:.2f}", f"{l60:.1f} / {l20:.1f}")
+        g.add_row(escape(name), escape(dof), "" if mm is None else f"{100 * mm:.2f}", f"{l60:.1f} / {l20:.1f}")
     console.print(g)

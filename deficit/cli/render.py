@@ -4,19 +4,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
 from rich.text import Text
 
-console = Console(stderr=True)
+from . import _common as C
+from ._common import err_console as console
+from ._common import fail as _fail
+from ._common import warn as _warn
 
 
-def _fail(msg: str) -> None:
-    console.print(Text.assemble(("error: ", "red"), msg), highlight=False, soft_wrap=True)
-    raise typer.Exit(2)
-
-
-def _warn(msg: str) -> None:
-    console.print(Text.assemble(("warning: ", "yellow"), msg), highlight=False, soft_wrap=True)
+MIN_WIDTH, MIN_HEIGHT = 64, 48  # as deficit.report.render.render_episodes
 
 
 def _check_reproduced(stored, result) -> str | None:
@@ -39,13 +35,14 @@ def render(
     results_dir: Path = typer.Argument(..., help="A sweep's results directory (deficit sweep --out)."),
     episode: str = typer.Option(..., "--episode", "-e",
                                 help="Episode id (episode_id column of episodes.csv; a unique prefix is enough)."),
-    out: Path = typer.Option(Path("episode.gif"), "--out", "-o", help="GIF to write."),
+    out: Path = typer.Option(Path("episode.gif"), "--out", "-o",
+                             help="GIF to write (FILE.gif; missing parent directories are created)."),
     compare: str = typer.Option(None, "--compare", "-c",
                                 help="A second episode id, drawn on the right (e.g. the failing level)."),
-    fps: float = typer.Option(15.0, "--fps", help="Frames per second of the GIF (at most 30, the recording rate)."),
-    max_seconds: float = typer.Option(None, "--max-seconds", help="Stop each episode after this many simulated s."),
-    width: int = typer.Option(480, "--width", help="Width of one episode's panel, px."),
-    height: int = typer.Option(360, "--height", help="Height, px."),
+    fps: float = typer.Option(15.0, "--fps", help="Frames per second of the GIF (> 0, at most 30, the recording rate)."),
+    max_seconds: float = typer.Option(None, "--max-seconds", help="Stop each episode after this many simulated s (> 0)."),
+    width: int = typer.Option(480, "--width", help=f"Width of one episode's panel, px (>= {MIN_WIDTH})."),
+    height: int = typer.Option(360, "--height", help=f"Height, px (>= {MIN_HEIGHT})."),
 ):
     """Re-simulate a stored episode and write an animated GIF: the character with its muscles drawn as
     polylines going from white to red, and thicker, with activation (MuscleVAE appendix C.3).
@@ -56,13 +53,24 @@ def render(
 
     Example: deficit render results/balance --episode 9665b6c0805e545e --compare 172832c9b50f8136 -o weak_vs_full.gif
     """
-    from ..report.render import RenderError, render_episodes, resolve_episode
+    from ..report.render import RECORD_HZ, RenderError, render_episodes, resolve_episode
 
+    # every argument is checked before anything is simulated
+    C.finite_number(fps, "--fps", low=0.0, low_open=True, high=RECORD_HZ, what="frame rate")
+    max_seconds = C.duration(max_seconds, "--max-seconds")
+    C.integer(width, "--width", low=MIN_WIDTH)
+    C.integer(height, "--height", low=MIN_HEIGHT)
+    C.output_file(out, "--out", suffixes=(".gif",), what="GIF file")
     try:
         first = resolve_episode(results_dir, episode)
         second = resolve_episode(results_dir, compare) if compare else None
     except RenderError as e:
         _fail(str(e))
+    except OSError as e:
+        _fail(C.os_error_message(e))
+    except (TypeError, KeyError, AttributeError, ValueError) as e:  # stored files of the wrong shape
+        _fail(f"{results_dir}: malformed results ({type(e).__name__}: {e}); expected the plan.json, "
+              "manifest.json and parts/ that deficit sweep writes")
     for st in (first, second):
         for w in (st.warnings if st else []):
             _warn(w)
@@ -71,6 +79,8 @@ def render(
                                width=width, height=height, max_seconds=max_seconds)
     except RenderError as e:
         _fail(str(e))
+    except OSError as e:
+        _fail(f"--out {out}: {C.os_error_message(e)}")
     for st, res in zip([first, second], info.results):
         if st is not None:
             w = _check_reproduced(st, res)
@@ -81,4 +91,4 @@ def render(
                    f"survived {res.survived_frames}/{res.clip_frames} frames, success={res.success}"
                    + (f" ({res.fall_reason})" if res.fall_reason else ""))
         console.print(Text(f"{label}: {outcome}"), highlight=False, soft_wrap=True)
-    print(f"wrote {info.path} ({info.frames} frames, {info.size[0]}x{info.size[1]})")
+    C.say(f"wrote {info.path} ({info.frames} frames, {info.size[0]}x{info.size[1]})")

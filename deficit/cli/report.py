@@ -7,16 +7,42 @@ from typing import Optional
 
 import typer
 
+from . import _common as C
+from ._common import fail
+
+HTML_SUFFIXES = (".html", ".htm")
+
+
+def report_path(results_dir: Path, output: Optional[Path]) -> Path:
+    """Where the report goes: -o FILE.html as given; -o DIR (an existing directory) -> DIR/report.html;
+    no -o -> RESULTS_DIR/report.html. Fails (exit 2) naming the path when it cannot be written there,
+    before anything is read or written."""
+    if output is None:
+        dest = results_dir / "report.html"
+        if results_dir.is_dir():
+            C.output_file(dest, "", suffixes=HTML_SUFFIXES, what="report file",
+                          hint="the default place; give -o to write the report elsewhere")
+    else:
+        dest = output / "report.html" if output.is_dir() else output
+        C.output_file(dest, "-o", suffixes=HTML_SUFFIXES, what="file")
+    files_dir = dest.parent / f"{dest.stem}_files"
+    if files_dir.exists() and not files_dir.is_dir():
+        fail(f"{files_dir}: is a file; the report's figures and tables go in a directory of that name "
+             f"(move the file, or choose another name than {dest.name})")
+    return dest
+
 
 def report(
     results_dir: Path = typer.Argument(
-        ..., help="A sweep's results directory (complete or still running).",
+        ..., help="A sweep's results directory (complete or still running); only read, unless the report "
+                  "goes in it (the default).",
         file_okay=False, dir_okay=True,
     ),
     output: Optional[Path] = typer.Option(
         None, "-o", "--output",
-        help="HTML file to write (default: RESULTS_DIR/report.html); figures (PNG, SVG) and "
-             "CSV tables go to <stem>_files/ beside it.",
+        help="HTML file to write (.html), or an existing directory to write report.html in (default: "
+             "RESULTS_DIR/report.html); figures (PNG, SVG) and CSV tables go to <stem>_files/ beside it. "
+             "Missing parent directories are created.",
     ),
     json_output: bool = typer.Option(
         False, "--json", help="Print a JSON summary (paths, figures, tolerance rows) to stdout.",
@@ -30,16 +56,18 @@ def report(
     """
     from ..report.html import render_report
 
+    dest = report_path(results_dir, output)
     try:
-        out = render_report(results_dir, output)
+        out = render_report(results_dir, dest)
     except FileNotFoundError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(code=2) from exc
+        fail(C.os_error_message(exc) if exc.filename else str(exc).strip('"'))
+    except OSError as exc:
+        fail(C.os_error_message(exc))
     if json_output:
         typer.echo(json.dumps(out.summary, indent=2))
         return
     s = out.summary
-    typer.echo(f"wrote {out.html} ({s['status']} sweep: {s['episodes']} episodes, "
-               f"{s['experiments']} experiments, {len(out.figures)} figures in {out.files_dir})")
+    C.say(f"wrote {out.html} ({s['status']} sweep: {s['episodes']} episodes, "
+          f"{s['experiments']} experiments, {len(out.figures)} figures in {out.files_dir})")
     for warning in s["warnings"]:
-        typer.echo(f"warning: {warning}", err=True)
+        C.warn(warning)
