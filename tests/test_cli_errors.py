@@ -7,6 +7,7 @@ All inputs are made by the tests; only one short real episode (0.2 s) is simulat
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import subprocess
 import sys
@@ -140,6 +141,24 @@ def test_run_refuses_a_duration_that_is_not_a_positive_finite_number(value):
     assert "success" not in res.output and time.perf_counter() - t0 < 5  # refused, not simulated
 
 
+@pytest.mark.parametrize("value", ["0.001", "1e-300", "0.03"])
+def test_run_refuses_a_duration_shorter_than_one_frame(value):
+    """0 frames would be judged a success (nothing to fail)."""
+    from deficit.sim import RECORD_HZ
+
+    assert float(value) < 1 / RECORD_HZ
+    res = invoke("run", "--motion", "balance", "--duration", value)
+    assert_one_line_error(res, "--duration", "one recorded frame")
+
+
+def test_run_of_exactly_one_frame_is_judged_on_that_frame():
+    from deficit.sim import RECORD_HZ
+
+    res = invoke("run", "--motion", "balance", "--duration", repr(1 / RECORD_HZ), "--json")
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["clip_frames"] == 1
+
+
 @pytest.mark.parametrize("value", ["-1", "-5", str(-2**40)])
 def test_run_refuses_a_negative_seed_naming_the_flag(value):
     res = invoke("run", "--motion", "balance", "--duration", "0.2", "--seed", value)
@@ -157,8 +176,6 @@ def test_run_accepts_the_boundaries_it_claims(tmp_path):
     res = invoke("run", "--motion", "balance", "--duration", "0.2", "--seed", "0", "--strength",
                  "gluteus_medius=0", "--strength", "hip_flexors=1", "--json")
     assert res.exit_code == 0, res.output
-    import json
-
     d = json.loads(res.stdout)
     assert d["clip_frames"] > 0 and 0 < d["survived_frames"] <= d["clip_frames"]
     assert d["strength"] and min(d["strength"].values()) == 0.0
@@ -166,7 +183,7 @@ def test_run_accepts_the_boundaries_it_claims(tmp_path):
 
 @pytest.mark.parametrize("args, flag", [
     (["--seconds", "0"], "--seconds"), (["--seconds", "nan"], "--seconds"), (["--seconds", "-3"], "--seconds"),
-    (["--seconds", "inf"], "--seconds"), (["--seeds", "0"], "--seeds"), (["--seeds", "-2"], "--seeds"),
+    (["--seconds", "inf"], "--seconds"), (["--seconds", "0.001"], "--seconds"), (["--seeds", "0"], "--seeds"), (["--seeds", "-2"], "--seeds"),
     (["--epochs", "0"], "--epochs"), (["--batch", "0"], "--batch"), (["--seed", "-1"], "--seed"),
 ])
 def test_train_refuses_nonsense_numbers_before_training(tmp_path, args, flag):

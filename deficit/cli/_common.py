@@ -74,11 +74,16 @@ def finite_number(value: float, flag: str, *, low: float | None = None, high: fl
     return v
 
 
-def duration(value: float | None, flag: str = "--duration") -> float | None:
-    """A simulated duration in seconds: None (the default) or finite, > 0 and at most a day."""
+def duration(value: float | None, flag: str = "--duration", *, frame_hz: float | None = None) -> float | None:
+    """A simulated duration in seconds: None (the default) or finite, > 0 and at most a day; with
+    `frame_hz`, at least one frame at that rate (a shorter episode has no frame to judge)."""
     if value is None:
         return None
-    return finite_number(value, flag, low=0.0, low_open=True, high=MAX_DURATION_S, what="number of seconds")
+    v = finite_number(value, flag, low=0.0, low_open=True, high=MAX_DURATION_S, what="number of seconds")
+    if frame_hz is not None and v < 1.0 / frame_hz - 1e-9:
+        fail(f"{flag} {v:g}: shorter than one recorded frame; expected at least 1/{frame_hz:g} s "
+             f"= {1.0 / frame_hz:.4g} s")
+    return v
 
 
 def integer(value: int, flag: str, *, low: int = 0) -> int:

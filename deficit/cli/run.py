@@ -55,8 +55,10 @@ def run(
 
     Example: deficit run --motion walk --strength gluteus_medius=0.6 --seed 1 --json
     """
+    from ..sim import RECORD_HZ
+
     C.integer(seed, "--seed", low=0)
-    duration = C.duration(duration)
+    duration = C.duration(duration, frame_hz=RECORD_HZ)
     if render:  # refused before the episode is simulated
         C.output_file(render, "--render", suffixes=(".gif",), what="GIF file")
 
@@ -164,7 +166,9 @@ def train(
     from ..control.train import collect_states, realization_error, train_network
     from ..model import load_character
 
-    seconds = C.duration(seconds, "--seconds")
+    from ..sim import RECORD_HZ
+
+    seconds = C.duration(seconds, "--seconds", frame_hz=RECORD_HZ)
     C.integer(seeds, "--seeds", low=1)
     C.integer(epochs, "--epochs", low=1)
     C.integer(batch, "--batch", low=1)
