@@ -2,14 +2,14 @@
 import numpy as np
 import pytest
 
-from deficit.control.policy import PolicyError, default_policy, load_policy, read_checkpoint, save_policy
+from deficit.control.policy import FORMAT_VERSION, PolicyError, default_policy, load_policy, read_checkpoint, save_policy
 
 
 def test_checkpoint_round_trip_and_refusals(character, tmp_path):
     pol = default_policy("walk", character)
     path = save_policy(tmp_path / "walk.pt", pol, character, training={"note": "test"})
     ck = read_checkpoint(path)
-    assert ck["format_version"] == 1
+    assert ck["format_version"] == FORMAT_VERSION
     assert ck["character"]["muscle_sha256"] == character.muscles.sha256
     assert ck["motion"]["id"] == "walk" and len(ck["motion"]["clip_sha256"]) == 64
     assert ck["trajectory_layer"]["kind"] == "deepmimic_walk"

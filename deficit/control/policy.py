@@ -4,6 +4,14 @@ Checkpoint format (a `torch.save` dict) — Version History
     1  format_version, created, character {id, muscle_sha256}, motion {id, clip_sha256},
        rates {control_hz, sim_hz, coordinator_hz}, trajectory_layer {kind, config},
        coordinator {kind, config, state_dict (network only)}, training {...}, versions {...}.
+    2  the same fields, holding only dicts, lists, str, int, float, bool, None and torch tensors
+       (version 1 stored numpy arrays and torch's TorchVersion string class).
+
+Checkpoints are read with `torch.load(weights_only=True)`: nothing in the file is run. Besides
+plain data only what version-1 files hold is allowed (numpy's array reconstruction and the
+TorchVersion str subclass, `_legacy_safe_globals`); any other Python object (a crafted file's
+payload) makes the file refused with a PolicyError. Arrays are handed to the controllers as numpy
+arrays whichever version stored them.
 
 `load_policy(path, motion, character)` rebuilds a `Policy`; a checkpoint made for another character
 (muscle-set hash) or another clip (clip hash) is refused with a message saying which.
@@ -12,6 +20,8 @@ from __future__ import annotations
 
 import hashlib
 import platform
+import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,7 +30,7 @@ import numpy as np
 
 from ..model import Character, asset_path
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 BUILTIN_MOTIONS = ("walk", "balance", "jumping_jack")
 
 
@@ -181,7 +191,7 @@ def save_policy(path: str | Path, policy: Policy, character: Character, training
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name("." + path.name + ".tmp")
-    torch.save(ck, tmp)
+    torch.save(to_plain(ck), tmp)
     tmp.replace(path)
     return path
 
@@ -196,21 +206,122 @@ def _versions() -> dict:
             "python": platform.python_version()}
 
 
+def to_plain(obj):
+    """`obj` with only what `torch.load(weights_only=True)` accepts without an allow-list: numpy
+    arrays become torch tensors (same dtype and values), numpy scalars Python numbers, str
+    subclasses (torch.__version__ is a TorchVersion) str, tuples lists."""
+    import torch
+
+    if isinstance(obj, dict):
+        return {str(k) if not isinstance(k, (str, int)) else k: to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind not in "biuf":
+            raise PolicyError(f"checkpoint field holds a {obj.dtype} array; expected numbers")
+        return torch.from_numpy(np.ascontiguousarray(obj).copy())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, bool) or obj is None:
+        return obj
+    if isinstance(obj, str):
+        return str(obj)
+    if isinstance(obj, int):
+        return int(obj)
+    if isinstance(obj, float):
+        return float(obj)
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    raise PolicyError(f"checkpoint field holds a {type(obj).__name__}; expected plain data (dict, list, "
+                      f"str, number, array)")
+
+
+def _to_numpy(obj):
+    """Tensors of a loaded checkpoint back to the numpy arrays the controllers take."""
+    import torch
+
+    if isinstance(obj, dict):
+        return {k: _to_numpy(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_to_numpy(v) for v in obj]
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu().numpy()
+    return obj
+
+
+def _legacy_safe_globals() -> list:
+    """What a version-1 checkpoint holds besides plain data: numpy arrays of numbers (rebuilt by
+    numpy's `_reconstruct` from dtype, shape and bytes; no code of the file runs) and TorchVersion
+    (a str)."""
+    from torch.torch_version import TorchVersion
+
+    try:
+        from numpy._core.multiarray import _reconstruct
+    except ImportError:  # numpy < 2
+        from numpy.core.multiarray import _reconstruct
+    numeric = [type(np.dtype(t)) for t in (np.bool_, np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16,
+                                           np.uint32, np.uint64, np.float16, np.float32, np.float64)]
+    return [_reconstruct, np.ndarray, np.dtype, *dict.fromkeys(numeric), TorchVersion]
+
+
+def _load_error(path: Path, e: Exception) -> str:
+    """One line for a checkpoint torch.load(weights_only=True) refused or could not read."""
+    msg = str(e)
+    if "Weights only load failed" in msg or "WeightsUnpickler" in msg:
+        name = re.search(r"GLOBAL (\S+)", msg) or re.search(r"but got <class '([^']+)'>", msg)
+        op = re.search(r"Unsupported operand (\d+)", msg)
+        what = (f"the Python object {name.group(1)}" if name else
+                f"pickle instruction {op.group(1)}" if op else "Python objects")
+        return (f"{path}: refused: it holds {what}, which only an unsafe load would build or run; a policy "
+                f"checkpoint holds only plain data and tensors (nothing of the file was run)")
+    first = msg.strip().splitlines()[0][:200] if msg.strip() else "truncated or corrupt"
+    return f"{path}: not a deficit policy checkpoint (unreadable, truncated or corrupt: {type(e).__name__}: {first})"
+
+
+_REQUIRED = {"character": ("id", "muscle_sha256"), "motion": ("id", "clip_sha256"),
+             "rates": ("sim_hz", "coordinator_hz"), "trajectory_layer": ("kind",), "coordinator": ("kind",)}
+
+
 def read_checkpoint(path: str | Path) -> dict:
+    """A checkpoint's dict, loaded without running anything in the file (weights_only).
+
+    Raises FileNotFoundError, or PolicyError (one line naming the file) for a file that is no
+    checkpoint, holds Python objects beyond plain data (refused: loading them would run code),
+    is of a newer format or lacks a field."""
     import torch
 
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: policy checkpoint not found")
+    if path.is_dir():
+        raise PolicyError(f"{path}: is a folder; expected a policy checkpoint (.pt) file")
+    with open(path, "rb") as fh:
+        head = fh.read(4)
+    if not head:
+        raise PolicyError(f"{path}: not a deficit policy checkpoint (the file is empty)")
+    if not (head.startswith(b"PK") or head[:1] == b"\x80"):  # torch.save: a zip, or a legacy pickle
+        raise PolicyError(f"{path}: not a deficit policy checkpoint (not a file written by torch.save)")
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
+        with torch.serialization.safe_globals(_legacy_safe_globals()), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # e.g. "Detected pickle protocol 4": the refusal says it
+            ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001
-        raise PolicyError(f"{path}: not a deficit policy checkpoint ({type(e).__name__}: {e})") from None
+        raise PolicyError(_load_error(path, e)) from None
     if not isinstance(ck, dict) or "format_version" not in ck:
         raise PolicyError(f"{path}: not a deficit policy checkpoint (no format_version)")
-    if ck["format_version"] > FORMAT_VERSION:
-        raise PolicyError(f"{path}: format_version {ck['format_version']} is newer than this deficit ({FORMAT_VERSION})")
-    return ck
+    fv = ck["format_version"]
+    if isinstance(fv, bool) or not isinstance(fv, int) or fv < 1:
+        raise PolicyError(f"{path}: format_version {fv!r}: expected an integer from 1 to {FORMAT_VERSION}")
+    if fv > FORMAT_VERSION:
+        raise PolicyError(f"{path}: format_version {fv} is newer than this deficit ({FORMAT_VERSION})")
+    for sec, keys in _REQUIRED.items():
+        if not isinstance(ck.get(sec), dict) or any(k not in ck[sec] for k in keys):
+            raise PolicyError(f"{path}: not a deficit policy checkpoint (no {sec} {{{', '.join(keys)}}})")
+    for k in ("sim_hz", "coordinator_hz"):
+        v = ck["rates"][k]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v < float("inf")):
+            raise PolicyError(f"{path}: rates.{k} {v!r}: expected a positive rate in Hz")
+    return _to_numpy(ck)
 
 
 def builtin_policy_path(motion: str) -> Path:
