@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from deficit.model.kinematics import axis_angle_to_quat, quat_mul, rest_pose
+from deficit.model.kinematics import axis_angle_to_quat, forward_kinematics, quat_mul, rest_pose
 from deficit.muscles import force_length_active, force_length_passive, force_velocity
 
 from _helpers import frames, random_pose
@@ -89,22 +89,88 @@ def test_torques_equal_moment_arms_times_force(character, layer):
     assert np.allclose(tau, G @ f, atol=1e-9)
 
 
-def test_muscle_forces_are_internal(character, layer):
-    """Σ forces and Σ moments of all anchor forces vanish: no net wrench on the body."""
+def _random_configuration(spec, rng):
+    """Random joint pose, and a random floating-base pose (anywhere, any orientation)."""
+    q = random_pose(spec, rng)
+    base_quat = axis_angle_to_quat(rng.normal(size=3), rng.uniform(0, np.pi))
+    return q, rng.normal(0, 2, 3), base_quat
+
+
+def _whole_body_rows(layer, link_pos, link_quat, force_n):
+    """The product's per-step torque pass (deficit.muscles.kernels._joint_torques, what `step_fast`
+    runs) with three extra ball joints whose subtree is the whole body, at the root, the right foot
+    and the left hand: their rows are the muscles' net moment about three non-collinear points,
+    which all vanish only if the net force and moment on the whole body do (the root's six rows of
+    τ = Σ J_kᵀ f_k). Returns (those 9 rows, the 28 actuated rows)."""
+    from deficit.muscles import kernels as K
+
+    spec = layer.spec
+    R = K.quats_to_rot(link_quat)
+    pts = K._points(link_pos, R, layer._k_pt_link, layer._k_pt_local)
+    anchors = K._anchors(pts, layer._k_pt_anchor, layer._k_pt_w, layer.A)
+    u, _ = K._segments(anchors, *layer._k_seg, layer.M)
+    seg_from, seg_to, seg_muscle = layer._k_seg
+    nl = link_pos.shape[0]
+    centres = [spec.bodies[b].index for b in ("root", "right_ankle", "left_wrist")]
+    tau = K._joint_torques(
+        pts, link_pos, R, force_n[seg_muscle], u, seg_from, seg_to, layer._k_pt_anchor, layer._k_pt_w,
+        layer._k_pt_link, layer.A, nl,
+        np.concatenate([centres, layer._k_joint_link]).astype(np.int64),
+        np.concatenate([[0, 3, 6], layer._k_joint_dof + 9]).astype(np.int64),
+        np.concatenate([[True] * 3, layer._k_joint_sph]),
+        np.vstack([np.zeros((3, 3)), layer._k_rev_axis]),
+        np.vstack([np.ones((3, nl), dtype=np.bool_), layer._k_sub]), layer.ndof + 9)
+    return tau[:9], tau[9:]
+
+
+def test_muscle_generalized_force_has_zero_root_rows(character):
+    """Muscle forces are internal: for random poses (base anywhere) and random activations, the
+    root rows of the muscles' generalized force, computed by the product's own torque pass, vanish
+    (measured < 4e-11 N·m and N against torques of 200-440 N·m; bound 1e-9), while its actuated rows
+    are exactly the torques `step_fast` applies. One blending weight off by 5% gives ~1-2 N·m."""
+    from scipy.spatial.transform import Rotation
+
     rng = np.random.default_rng(11)
-    q = random_pose(character.spec, rng)
-    pos, rot = frames(character.spec, q)
-    anchors = layer.anchors_world(pos, rot)
-    f = rng.uniform(10, 1000, layer.M)
-    seg = anchors[layer.seg_to] - anchors[layer.seg_from]
-    u = seg / np.linalg.norm(seg, axis=1, keepdims=True)
-    g = u * f[layer.seg_muscle][:, None]
-    F = np.zeros_like(anchors)
-    np.add.at(F, layer.seg_from, g)  # eq. 20: f_k^+ towards the next anchor
-    np.add.at(F, layer.seg_to, -g)  # f_k^- towards the previous anchor
-    assert np.abs(F).max() > 10  # forces are really there
-    assert np.linalg.norm(F.sum(0)) < 1e-8
-    assert np.linalg.norm(np.cross(anchors, F).sum(0)) < 1e-8
+    layer = character.muscle_layer()
+    for _ in range(5):
+        q, base_pos, base_quat = _random_configuration(character.spec, rng)
+        pos, rot = forward_kinematics(character.spec, base_pos, base_quat, q)
+        quat = Rotation.from_matrix(rot).as_quat()
+        layer.reset()
+        tau, st = layer.step_fast(pos, quat, rng.uniform(0, 1, layer.M), 1 / 240)
+        root, actuated = _whole_body_rows(layer, pos, quat, st.force_n)
+        assert np.abs(tau).max() > 100.0 and st.force_n.max() > 1000.0  # the muscles pull hard
+        assert np.array_equal(actuated, tau)  # the same pass as the episodes' torques
+        assert np.abs(root).max() < 1e-9, root
+
+
+def test_muscle_lengths_do_not_change_when_the_whole_body_moves(character):
+    """The same property by virtual work, through the routing only: the root rows of the generalized
+    force are -Σ f dl/dq_root (central differences of the muscle lengths when the whole body is
+    translated or rotated about the root), with the forces of random activations. Measured < 1.3e-6
+    (finite-difference noise; bound 1e-4) against forces of 1600-2000 N; 0.05-0.75 with one blending
+    weight off by 5%."""
+    rng = np.random.default_rng(12)
+    layer = character.muscle_layer()
+    spec = character.spec
+    eps = 1e-6
+    for _ in range(3):
+        q, base_pos, base_quat = _random_configuration(spec, rng)
+        layer.reset()
+        _, st = layer.step(*forward_kinematics(spec, base_pos, base_quat, q), rng.uniform(0, 1, layer.M), 1 / 240)
+        rows = []
+        for k in range(6):
+            e = np.eye(3)[k % 3] * eps
+            lengths = []
+            for sgn in (+1, -1):
+                if k < 3:  # translation along a world axis
+                    frames_ = forward_kinematics(spec, base_pos + sgn * e, base_quat, q)
+                else:  # rotation about a world axis through the root
+                    frames_ = forward_kinematics(spec, base_pos, quat_mul(axis_angle_to_quat(e, sgn * eps), base_quat), q)
+                lengths.append(layer.lengths(*frames_))
+            rows.append(-st.force_n @ (lengths[0] - lengths[1]) / (2 * eps))
+        assert st.force_n.max() > 1000.0
+        assert np.abs(rows).max() < 1e-4, rows
 
 
 def test_force_scales_linearly_with_strength(character):
