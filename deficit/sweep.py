@@ -618,14 +618,13 @@ def _motion_files(motion: str, pkg: Path, character=None) -> list[str]:
 def _default_policy_files(motion: str, pkg: Path, character=None) -> list[str]:
     """The checkpoint an episode without --policy loads (none: a policy built in code)."""
     with contextlib.suppress(Exception):
-        from .control.policy import builtin_policy_path, imported_model, motion_source
+        from .control.policy import builtin_motion, builtin_policy_file, imported_model
 
         if imported_model(character) is not None:
             return []  # imported models: the tracking policy is built in code from the clip
-        mid = motion_source(motion)[0]
-        p = builtin_policy_path(mid)
-        files = [str(p)] if p.is_file() else []
-        if mid == "walk":  # the walk's trajectory layer reads DeepMimic's TF checkpoint
+        p = builtin_policy_file(motion)  # by content: a user file named walk.bvh is no built-in
+        files = [str(p)] if p is not None else []
+        if builtin_motion(motion) == "walk":  # the walk's trajectory layer reads DeepMimic's TF checkpoint
             from .control.deepmimic import default_checkpoint_path
 
             prefix = default_checkpoint_path()

@@ -1,8 +1,23 @@
-"""Policy checkpoints (issue 4 §1)."""
+"""Policy checkpoints (issue 4 §1); built-in policies and loops found by clip content (issue 13)."""
+import os
+import shutil
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from deficit.control.policy import FORMAT_VERSION, PolicyError, default_policy, load_policy, read_checkpoint, save_policy
+from deficit.control.policy import (
+    FORMAT_VERSION,
+    PolicyError,
+    builtin_motion,
+    builtin_policy_file,
+    builtin_policy_path,
+    default_policy,
+    load_policy,
+    motion_source,
+    read_checkpoint,
+    save_policy,
+)
 
 
 def test_checkpoint_round_trip_and_refusals(character, tmp_path):
@@ -52,3 +67,106 @@ def test_shipped_policies_match_the_character_and_clips(character, motion):
     assert "network" in ck["alternates"] and ck["training"]["realization_error_network"] < 0.2
     net = load_policy(None, motion, character, {"coordinator": "network"}).coordinator
     assert net.kind == "network" and net.weights is not None
+
+
+# ---------------------------------------------------------------- built-ins by content, not by name
+
+
+def _builtin_file(name):
+    return Path(motion_source(name)[1])
+
+
+def _altered_copy(src, dst):
+    """The clip with its Frame Time changed by 1e-6 s: same skeleton and poses, other content."""
+    text = Path(src).read_text()
+    head, sep, rest = text.partition("Frame Time:")
+    ft, nl, frames = rest.lstrip().partition("\n")
+    dst.write_text(f"{head}{sep} {float(ft) + 1e-6:.7f}{nl}{frames}")
+    return dst
+
+
+def test_user_clip_named_walk_gets_the_default_policy_not_the_walk_one(character, tmp_path):
+    """A user file called walk.bvh (an in-place clip) used to be matched to the built-in walk policy
+    by its stem and refused by the clip-hash check; it gets the tracking layer, no DeepMimic walk
+    layer, and does not loop (its content is in place)."""
+    from deficit.motion.clips import builtin_path
+
+    user = _altered_copy(builtin_path("balance"), (tmp_path / "my").mkdir() or tmp_path / "my" / "walk.bvh")
+    assert builtin_motion(str(user), character) is None and builtin_policy_file(str(user), character) is None
+    pol = load_policy(None, str(user), character)
+    assert type(pol.layer).__name__ == "TrackingLayer" and "checkpoint" not in pol.meta
+    assert pol.meta["trajectory_layer"]["kind"] == "tracking"
+    assert pol.loop is False
+    assert default_policy(str(user), character).meta["trajectory_layer"]["kind"] == "tracking"
+
+
+def test_user_clip_identical_to_a_builtin_gets_its_shipped_policy(character, tmp_path):
+    """Found by content: the built-in balance clip copied to walk.bvh is the balance clip (its
+    shipped policy, no loop); the DeepMimic walk file copied under any name is the walk (its
+    shipped policy with the DeepMimic layer, looping)."""
+    bal = tmp_path / "walk.bvh"
+    shutil.copy(_builtin_file("balance"), bal)
+    assert builtin_motion(str(bal), character) == "balance"
+    assert builtin_policy_file(str(bal), character) == builtin_policy_path("balance")
+    pol = load_policy(None, str(bal), character)
+    assert pol.meta["checkpoint"] == str(builtin_policy_path("balance")) and pol.loop is False
+    gait = tmp_path / "gait.txt"
+    shutil.copy(_builtin_file("walk"), gait)
+    assert builtin_motion(str(gait), character) == "walk"
+    pol = load_policy(None, str(gait), character)
+    assert pol.meta["checkpoint"] == str(builtin_policy_path("walk"))
+    assert type(pol.layer).__name__ == "DeepMimicWalkLayer" and pol.loop is True
+    assert default_policy(str(gait), character).meta["trajectory_layer"]["kind"] == "deepmimic_walk"
+
+
+def test_loop_comes_from_content_not_name(character, tmp_path):
+    """The packaged 5-cycle walk BVH saved as balance.bvh loops (it is a gait cycle: last pose =
+    first, root travelling) and so runs the walk's default duration; it used to be refused by the
+    balance policy's clip hash, and with any other stem it would not have looped."""
+    from deficit.motion.clips import builtin_path
+
+    user = tmp_path / "balance.bvh"
+    shutil.copy(builtin_path("walk"), user)
+    assert builtin_policy_file(str(user), character) is None  # the walk policy's clip is DeepMimic's file
+    pol = load_policy(None, str(user), character)
+    assert pol.loop is True and type(pol.layer).__name__ == "TrackingLayer"
+    other = tmp_path / "stroll.bvh"
+    shutil.copy(builtin_path("walk"), other)
+    assert load_policy(None, str(other), character).loop is True
+
+
+@pytest.mark.parametrize("motion,loop", [("walk", True), ("balance", False), ("jumping_jack", False)])
+def test_builtin_clips_loop_as_before(character, motion, loop):
+    """Built-in behaviour unchanged: the walk loops (20 s episodes), balance and jumping jack do not
+    (clip + hold), also when given by path."""
+    pol = load_policy(None, motion, character)
+    assert pol.loop is loop and pol.meta["checkpoint"] == str(builtin_policy_path(motion))
+    if motion != "walk":
+        from deficit.motion.clips import builtin_path, load_motion
+
+        assert load_motion(builtin_path(motion)).loop is False and load_motion(motion).loop is False
+
+
+def test_episode_from_a_user_file_named_walk(tmp_path):
+    """End to end: `deficit run --motion my/walk.bvh` runs (it was refused)."""
+    from deficit.motion.clips import builtin_path
+    from deficit.results import EpisodeConfig
+    from deficit.sim import run_episode
+
+    user = _altered_copy(builtin_path("balance"), tmp_path / "walk.bvh")
+    res = run_episode(EpisodeConfig(motion=str(user), duration_s=0.25, seed=0))
+    assert res.survived_frames > 0 and res.fall_reason == ""
+
+
+def test_sweep_default_policy_files_by_content(tmp_path):
+    """The sweep's record of the files an episode reads: a user walk.bvh reads no shipped policy and
+    no DeepMimic TF checkpoint; the built-in walk reads both."""
+    from deficit.motion.clips import builtin_path
+    from deficit.sweep import _default_policy_files
+
+    user = _altered_copy(builtin_path("balance"), tmp_path / "walk.bvh")
+    assert _default_policy_files(str(user), tmp_path) == []
+    files = _default_policy_files("walk", tmp_path)
+    assert files[0] == str(builtin_policy_path("walk")) and len(files) > 1
+    assert _default_policy_files("balance", tmp_path) == [str(builtin_policy_path("balance"))]
+

@@ -14,11 +14,16 @@ payload) makes the file refused with a PolicyError. Arrays are handed to the con
 arrays whichever version stored them.
 
 `load_policy(path, motion, character)` rebuilds a `Policy`; a checkpoint made for another character
-(muscle-set hash) or another clip (clip hash) is refused with a message saying which.
+(muscle-set hash) or another clip (clip hash) is refused with a message saying which. Without a
+path, a built-in policy is picked by the clip's content: the shipped checkpoint of a built-in
+name, or the one whose recorded clip hash equals the file's (a user file merely named walk.bvh gets
+the default policy for its clip). Whether a clip loops is the trajectory's own content-based
+`loop` (the first pose repeated at the end and the root travelling), never the file name.
 """
 from __future__ import annotations
 
 import hashlib
+import os
 import platform
 import re
 import warnings
@@ -93,6 +98,31 @@ def motion_source(motion: str, character: Character | None = None) -> tuple[str,
     return p.stem, str(p)
 
 
+def builtin_motion(motion: str, character: Character | None = None) -> str | None:
+    """The built-in humanoid clip `motion` is, decided by content: a built-in name, or a file whose
+    bytes equal that clip's file; None for any other clip (whatever its name) and for every clip of
+    an imported model."""
+    if imported_model(character) is not None:
+        return None
+    if motion in BUILTIN_MOTIONS:
+        return motion
+    p = Path(motion)
+    if not p.is_file():
+        return None
+    size, sha = p.stat().st_size, None
+    for name in BUILTIN_MOTIONS:
+        try:
+            src = Path(motion_source(name)[1])
+            if not src.is_file() or src.stat().st_size != size:
+                continue
+            sha = sha or sha256_file(p)
+            if sha256_file(src) == sha:
+                return name
+        except (OSError, ValueError, ImportError):
+            continue
+    return None
+
+
 def load_reference(motion: str, character: Character | None = None):
     """The clip as a ReferenceTrajectory on the character's own joints."""
     if imported_model(character) is not None:
@@ -145,7 +175,9 @@ def default_policy(motion: str, character: Character, coordinator: str | None = 
     (e.g. "whole_body", the inverse-dynamics walking layer: longer MASS walks torque-only, shorter
     through MASS's muscles, README "The Lee 2019 model")."""
     mid, src = motion_source(motion, character)
-    kind = layer or ("deepmimic_walk" if mid == "walk" and imported_model(character) is None else "tracking")
+    # the DeepMimic walk layer for the built-in walk only (by name or identical content), not for a
+    # user file that happens to be called walk.bvh
+    kind = layer or ("deepmimic_walk" if builtin_motion(motion, character) == "walk" else "tracking")
     if kind not in LAYER_KINDS:
         raise PolicyError(f"unknown trajectory layer {kind!r}; valid: {', '.join(LAYER_KINDS)}")
     # walk: mass matrix and bias forces of the stable PD every 2nd step (120 Hz): measured torque-only
@@ -159,7 +191,9 @@ def default_policy(motion: str, character: Character, coordinator: str | None = 
 
 def _assemble(layer, coord, mid, clip_sha, meta) -> Policy:
     ref = layer.reference
-    loop = bool(getattr(ref, "loop", False)) and mid in ("walk", "run")
+    # loop: the trajectory's own detection from the clip's content (DeepMimic "wrap", or the last
+    # pose repeating the first with the root travelling), never the clip's name
+    loop = bool(getattr(ref, "loop", False))
     # cycle_s: one gait cycle for clips repeated at load time (MASS walk), else the clip
     return Policy(layer=layer, coordinator=coord, motion_id=mid, clip_sha256=clip_sha, loop=loop,
                   cycle_s=float(getattr(ref, "cycle_s", ref.duration_s)), clip_duration_s=float(ref.duration_s),
@@ -328,18 +362,49 @@ def builtin_policy_path(motion: str) -> Path:
     return asset_path(f"policies/{motion}.pt")
 
 
+_RECORDED: dict = {}  # shipped checkpoint -> ((mtime_ns, size), recorded clip sha256)
+
+
+def _recorded_clip_sha(path: Path) -> str | None:
+    try:
+        st = path.stat()
+        key = (st.st_mtime_ns, st.st_size)
+        if _RECORDED.get(path, (None,))[0] != key:
+            _RECORDED[path] = (key, read_checkpoint(path)["motion"]["clip_sha256"])
+        return _RECORDED[path][1]
+    except (OSError, PolicyError):
+        return None
+
+
+def builtin_policy_file(motion: str, character: Character | None = None) -> Path | None:
+    """The shipped checkpoint for a clip, found by content: a built-in name's own checkpoint, else
+    the one whose recorded clip sha256 equals the file's; None for a user clip (any name) and for
+    imported models (their policy is built in code from the clip)."""
+    if imported_model(character) is not None:
+        return None
+    if motion in BUILTIN_MOTIONS:
+        cand = builtin_policy_path(motion)
+        return cand if cand.is_file() else None
+    if not os.path.isfile(motion):
+        return None
+    sha = sha256_file(motion)
+    for name in BUILTIN_MOTIONS:
+        cand = builtin_policy_path(name)
+        if cand.is_file() and _recorded_clip_sha(cand) == sha:
+            return cand
+    return None
+
+
 def load_policy(path: str | None, motion: str, character: Character, options: dict | None = None) -> Policy:
     """The policy for an episode: `path`, else the motion's shipped checkpoint, else the default."""
     options = options or {}
     if path is None and options.get("layer"):
         return default_policy(motion, character, options.get("coordinator"), options.get("layer"))
     if path is None:
-        mid, _ = motion_source(motion, character)
-        cand = builtin_policy_path(mid)
-        if imported_model(character) is None and mid in BUILTIN_MOTIONS and cand.exists():
-            path = str(cand)
-        else:
+        cand = builtin_policy_file(motion, character)
+        if cand is None:
             return default_policy(motion, character, options.get("coordinator"), options.get("layer"))
+        path = str(cand)
     ck = read_checkpoint(path)
     chc = ck["character"]
     if chc["id"] != character.name or chc["muscle_sha256"] != character.muscles.sha256:

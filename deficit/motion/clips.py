@@ -52,9 +52,6 @@ def resolve_motion_path(name_or_path: str | os.PathLike) -> str:
     raise MotionError(f"unknown motion {s!r}: not a built-in name ({', '.join(BUILTIN_NAMES)}) and no such file")
 
 
-BUILTIN_LOOP = {"walk": True, "balance": False, "jumping_jack": False}
-
-
 def _mark_loop(traj: ReferenceTrajectory, tol_rad: float = 0.02, min_travel_m: float = 0.1) -> ReferenceTrajectory:
     """Set loop / cycle_offset_m for a locomotion cycle: the last frame repeats the first pose
     (joint angles within tol) and the root has travelled at least min_travel_m horizontally.
@@ -105,9 +102,7 @@ def load_motion(name_or_path: str | os.PathLike, fps: float | None = None, prese
             raise BVHError(path, None, "the clip has no frames; expected Frames: 1 or more")
         if is_humanoid_skeleton(bvh.names) and mapping is None and preset is None:
             traj = humanoid_bvh_to_trajectory(bvh, name=base)
-            traj = _mark_loop(traj)
-            if os.fspath(name_or_path) in BUILTIN_LOOP and not BUILTIN_LOOP[os.fspath(name_or_path)]:
-                traj.loop = False
+            traj = _mark_loop(traj)  # by content only, whatever the clip is called
         else:
             m, opts = (None, {})
             lines = None
