@@ -332,10 +332,25 @@ def _looks_like_path(ref: str) -> bool:
     return os.sep in ref or "/" in ref or ref.lower().endswith(CLIP_SUFFIXES)
 
 
-def resolve_motion(ref: str, base_dir: Path, where: str) -> str:
-    """A built-in motion name as is, or an existing clip path made absolute."""
+def _model_clip(ref: str, model: str | None) -> bool:
+    """True when `ref` names one of an imported MASS model's own clips (<model dir>/motion/REF.bvh),
+    which `deficit run --model mass:DIR --motion REF` takes."""
+    if not (model or "").startswith("mass:") or _looks_like_path(ref):
+        return False
+    try:
+        from .model.mass import resolve_paths as mass_paths
+
+        skeleton, _ = mass_paths(model[len("mass:"):])
+    except (OSError, ValueError):
+        return False  # a bad model is reported when the character is loaded
+    return (skeleton.parent / "motion" / f"{ref}.bvh").is_file()
+
+
+def resolve_motion(ref: str, base_dir: Path, where: str, model: str | None = None) -> str:
+    """A built-in motion name or a clip name of the (imported) model as is, or an existing clip
+    path made absolute."""
     names = builtin_motions()
-    if ref in names:
+    if ref in names or _model_clip(ref, model):
         return ref
     p = Path(ref).expanduser()
     if not p.is_absolute():
@@ -368,6 +383,6 @@ def resolve_paths(exp: Experiment, *, base_dir: Path, source: str) -> Experiment
     data = exp.model_dump(mode="python")
     data["policy"] = resolve_policy(data["policy"], base_dir, f"{source}: policy")
     for i, m in enumerate(data["motions"]):
-        m["motion"] = resolve_motion(m["motion"], base_dir, f"{source}: motions.{i}.motion")
+        m["motion"] = resolve_motion(m["motion"], base_dir, f"{source}: motions.{i}.motion", data.get("model"))
         m["policy"] = resolve_policy(m["policy"], base_dir, f"{source}: motions.{i}.policy")
     return Experiment.model_validate(data)

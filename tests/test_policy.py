@@ -170,3 +170,60 @@ def test_sweep_default_policy_files_by_content(tmp_path):
     assert files[0] == str(builtin_policy_path("walk")) and len(files) > 1
     assert _default_policy_files("balance", tmp_path) == [str(builtin_policy_path("balance"))]
 
+
+# ---------------------------------------------------------------- an imported model's own clip names
+
+REF = Path(os.environ.get("DEFICIT_MASS_REF", Path(__file__).resolve().parents[1].parent / "shared" / "reference"
+                          / "mass"))
+needs_mass = pytest.mark.skipif(not (REF / "human.xml").is_file(), reason=f"MASS reference model not at {REF}")
+
+
+@needs_mass
+def test_sweep_takes_a_mass_clip_name(tmp_path):
+    """`deficit sweep --model mass:DIR --motion kick` was refused ("neither a built-in motion nor a
+    clip file") although `deficit run` takes it; the model's own clips are valid names, others are
+    still refused by name."""
+    from deficit.experiment import ExperimentError, apply_overrides, load_experiment
+
+    exp = apply_overrides(None, motions=["kick"], model=f"mass:{REF}", groups=["gluteus_medius"])
+    assert [m.motion for m in exp.motions] == ["kick"]
+    with pytest.raises(ExperimentError, match="'kikc'"):
+        apply_overrides(None, motions=["kikc"], model=f"mass:{REF}", groups=["gluteus_medius"])
+    with pytest.raises(ExperimentError, match="'kick'"):  # the humanoid has no clip called kick
+        apply_overrides(None, motions=["kick"], groups=["gluteus_medius"])
+    cfg = tmp_path / "exp.yaml"
+    cfg.write_text(f"model: mass:{REF}\nmotions: [kick, walk]\ngroups: [gluteus_medius]\n")
+    assert [m.motion for m in load_experiment(cfg).motions] == ["kick", "walk"]
+
+
+@needs_mass
+def test_sweep_plan_and_preflight_take_a_mass_clip_name():
+    """What the sweep does before its first episode, with the real MASS character."""
+    from deficit.experiment import apply_overrides
+    from deficit.model import load_character
+    from deficit.sweep import expand, preflight
+
+    mass = load_character(f"mass:{REF}")
+    plan = expand(apply_overrides(None, motions=["kick"], model=f"mass:{REF}", groups=["gluteus_medius"],
+                                  levels=[1.0]), mass)
+    assert {c.motion for c in plan.configs} == {"kick"}
+    preflight(plan, mass)  # raises SweepError for a clip the model does not have
+
+
+@needs_mass
+@pytest.mark.slow
+def test_sweep_cli_runs_a_mass_clip_name(tmp_path):
+    """End to end (15 s: a worker process and one MASS episode)."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from deficit.cli import app
+
+    r = CliRunner().invoke(app, ["sweep", "--model", f"mass:{REF}", "--motion", "kick", "--group", "gluteus_medius",
+                                 "--levels", "1", "--seeds", "1", "--duration", "0.1", "--out", str(tmp_path / "o"),
+                                 "--json"])
+    assert r.exit_code == 0, r.output
+    assert "neither a built-in motion" not in r.output
+    summary = json.loads(r.output[r.output.index("{"):])
+    assert summary["complete"] and summary["errored"] == 0 and summary["tolerance"][0]["motion"] == "kick"
