@@ -490,15 +490,24 @@ def test_cli_errors_and_json(tmp_path, monkeypatch):
 def test_bench_sweep_reports_throughput(monkeypatch):
     from deficit.bench_sweep import bench_sweep
 
-    monkeypatch.setenv("FAKE_EPISODE_BUSY_S", "0.15")
-    r = bench_sweep("walk", "trunk", episodes=2, duration_s=None, episode_fn=FAKE, character=FakeCharacter())
+    # Episodes that wait 0.4 s without using the CPU: two workers overlap them whatever else runs on
+    # the 2 shared cores, so the bench must see two workers finish the same episodes faster; the
+    # old check (speedup == ratio of the rates) held by construction, even with no parallelism.
+    episodes, wait_s = 4, 0.4
+    monkeypatch.setenv("FAKE_EPISODE_SLEEP_S", str(wait_s))
+    r = bench_sweep("walk", "trunk", episodes=episodes, duration_s=None, episode_fn=FAKE, character=FakeCharacter())
     for n in (1, 2):
         w = r["workers"][n]
-        assert w["episodes_per_min"] > 0 and w["sim_s_per_wall_s_per_worker"] > 0 and w["startup_s"] >= 0
-    # 2 CPU-bound episodes of 0.15 s: one worker cannot exceed 400/min. (The speedup itself is
-    # not asserted here: the 2 cores are shared; test_real_two_workers_throughput measures it.)
-    assert r["workers"][1]["episodes_per_min"] < 400
-    assert r["speedup"] == pytest.approx(r["workers"][2]["episodes_per_min"] / r["workers"][1]["episodes_per_min"], rel=1e-2)
+        # n workers cannot beat n episodes per wait: 60 n / 0.4 s = 150 n episodes/min
+        assert 0 < w["episodes_per_min"] <= 60.0 * n / wait_s, (n, w)
+        assert w["startup_s"] >= 0 and w["run_wall_s"] >= episodes / n * wait_s
+        # every episode counted once: the fake one simulates CLIP_FRAMES / 30 s = 2 s
+        assert w["sim_time_s"] == pytest.approx(episodes * CLIP_FRAMES / 30.0)
+        assert 0 < w["steady_episodes_per_min"] <= 60.0 * n / wait_s, (n, w)
+    # After each worker's first episode (imports): ideal 2.0, measured 1.99; workers taking turns
+    # give 1.0. Overall, start-up included, measured 1.39 on a busy machine (ideal 2.0, turns 1.0).
+    assert r["steady_speedup"] > 1.5, r["workers"]
+    assert r["speedup"] > 1.15, r["workers"]
 
 
 # --------------------------------------------------------------------------------------------
