@@ -27,6 +27,13 @@ from scipy.spatial.transform import Rotation
 CHANNEL_NAMES = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
 _CHANNEL_CANON = {c.lower(): c for c in CHANNEL_NAMES}
 
+# Accepted ranges: finite values beyond these are not motion capture (a 1e300 angle, a 1e-300 s
+# frame) and would only fail later without a file or a line (SVD did not converge, a 1e300-frame
+# resampling). Lengths are in file units, so the bound is generous for mm files too (1 km).
+FRAME_TIME_RANGE_S = (1e-4, 10.0)  # 10 kHz .. 0.1 Hz
+MAX_LENGTH = 1e6  # |OFFSET|, |End Site|, |position channel| in file units
+MAX_ANGLE_DEG = 1e5  # |rotation channel| in degrees (~280 turns: unwrapped spins are fine)
+
 
 class BVHError(ValueError):
     """A malformed BVH file. `file` and `line` (1-based, or None) locate the problem."""
@@ -81,6 +88,8 @@ class Bvh:
     motion: np.ndarray
     path: str = ""
     _col: list[int] = field(default_factory=list, repr=False)
+    # 1-based line numbers of the MOTION header ("Frames", "Frame Time", "MOTION") when parsed from text
+    lines: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self):
         self.motion = np.asarray(self.motion, dtype=float).reshape(-1, self.num_channels)
@@ -116,6 +125,13 @@ class Bvh:
             if j.name == name:
                 return i
         raise KeyError(f"{self.path or '<bvh>'}: no joint named {name!r}; joints: {self.names}")
+
+    def frames(self, start: int, stop: int | None = None) -> "Bvh":
+        """The same hierarchy with frames [start, stop) only (a copy of those rows of `motion`)."""
+        b = Bvh(joints=self.joints, frame_time_s=self.frame_time_s, motion=self.motion[start:stop].copy(),
+                path=self.path)
+        b.lines = dict(self.lines)
+        return b
 
     def joint(self, name: str) -> BvhJoint:
         return self.joints[self.index(name)]
@@ -284,23 +300,63 @@ class _Tokens:
         return np.array(vals, dtype=float)
 
 
-def _parse_joint(tk: _Tokens, joints: list[BvhJoint], parent: int, keyword_line: int, name: str) -> None:
+def _check_lengths(path: str, line: int, vals: np.ndarray, what: str) -> np.ndarray:
+    bad = np.nonzero(~(np.abs(vals) < MAX_LENGTH))[0]
+    if len(bad):
+        raise BVHError(path, line, f"{what}: value {vals[bad[0]]!r} is out of range; expected a finite "
+                                   f"length with |x| < {MAX_LENGTH:g} (file units)")
+    return vals
+
+
+class _Open:
+    """A joint whose '{' has been read and whose '}' has not (the parser's explicit stack)."""
+
+    __slots__ = ("name", "index", "line", "offset", "offset_line", "channels", "end_site")
+
+    def __init__(self, name: str, index: int, line: int):
+        self.name, self.index, self.line = name, index, line
+        self.offset = None
+        self.offset_line = line
+        self.channels: tuple[str, ...] = ()
+        self.end_site = None
+
+
+def _parse_hierarchy(tk: _Tokens, joints: list[BvhJoint], root_line: int, root_name: str) -> None:
+    """Joints from the ROOT's '{' to its '}'. Iterative (an explicit stack, no recursion): any depth
+    parses; a joint name used twice is refused (roles, --mapping and reports address joints by name)."""
     path = tk.path
-    tok, ln = tk.next(f"'{{' after joint {name!r}")
-    if tok != "{":
-        raise BVHError(path, ln, f"expected '{{' after joint {name!r}, found {tok!r}")
-    offset = None
-    channels: tuple[str, ...] = ()
-    me = len(joints)
-    joints.append(BvhJoint(name=name, parent=parent, offset=np.zeros(3)))
-    end_site = None
-    while True:
-        tok, ln = tk.next(f"'}}' closing joint {name!r} (opened on line {keyword_line})")
+    seen: dict[str, int] = {}
+    stack: list[_Open] = []
+
+    def open_joint(name: str, parent: int, line: int) -> None:
+        if name in seen:
+            raise BVHError(path, line, f"duplicate joint name {name!r} (first defined on line {seen[name]}); "
+                                       "expected every joint name to be unique")
+        seen[name] = line
+        tok, ln = tk.next(f"'{{' after joint {name!r}")
+        if tok != "{":
+            raise BVHError(path, ln, f"expected '{{' after joint {name!r}, found {tok!r}")
+        stack.append(_Open(name, len(joints), line))
+        joints.append(BvhJoint(name=name, parent=parent, offset=np.zeros(3)))
+
+    open_joint(root_name, -1, root_line)
+    while stack:
+        cur = stack[-1]
+        name = cur.name
+        tok, ln = tk.next(f"'}}' closing joint {name!r} (opened on line {cur.line})")
         up = tok.upper()
         if tok == "}":
-            break
+            stack.pop()
+            if cur.offset is None:
+                raise BVHError(path, cur.line, f"joint {name!r} has no OFFSET")
+            j = joints[cur.index]
+            j.offset = cur.offset
+            j.channels = cur.channels
+            j.end_site = cur.end_site
+            continue
         if up == "OFFSET":
-            offset = tk.floats(3, f"OFFSET of joint {name!r}")
+            cur.offset = _check_lengths(path, ln, tk.floats(3, f"OFFSET of joint {name!r}"),
+                                        f"OFFSET of joint {name!r}")
         elif up == "CHANNELS":
             ntok, nln = tk.next("channel count")
             try:
@@ -319,7 +375,7 @@ def _parse_joint(tk: _Tokens, joints: list[BvhJoint], parent: int, keyword_line:
                 if canon in chans:
                     raise BVHError(path, cln, f"joint {name!r}: channel {canon} listed twice")
                 chans.append(canon)
-            channels = tuple(chans)
+            cur.channels = tuple(chans)
         elif up in ("JOINT", "ROOT"):
             if up == "ROOT":
                 raise BVHError(path, ln, f"ROOT inside joint {name!r}: missing '}}' before it? "
@@ -327,8 +383,8 @@ def _parse_joint(tk: _Tokens, joints: list[BvhJoint], parent: int, keyword_line:
             parts = tk.rest_of_line(ln)
             if not parts:
                 raise BVHError(path, ln, "JOINT without a name")
-            joints[me].channels = channels  # channels come before children in valid files
-            _parse_joint(tk, joints, me, ln, " ".join(parts))
+            joints[cur.index].channels = cur.channels  # channels come before children in valid files
+            open_joint(" ".join(parts), cur.index, ln)
         elif up == "END":
             site, sln = tk.next("'Site' after 'End'")
             if site.upper() != "SITE":
@@ -339,21 +395,17 @@ def _parse_joint(tk: _Tokens, joints: list[BvhJoint], parent: int, keyword_line:
             o, oln = tk.next("OFFSET in End Site")
             if o.upper() != "OFFSET":
                 raise BVHError(path, oln, f"expected OFFSET in End Site of joint {name!r}, found {o!r}")
-            end_site = tk.floats(3, f"End Site OFFSET of joint {name!r}")
+            cur.end_site = _check_lengths(path, oln, tk.floats(3, f"End Site OFFSET of joint {name!r}"),
+                                          f"End Site OFFSET of joint {name!r}")
             c, cln = tk.next("'}' closing End Site")
             if c != "}":
                 raise BVHError(path, cln, f"expected '}}' closing End Site of joint {name!r}, found {c!r}")
         elif up == "MOTION":
             raise BVHError(path, ln, f"unbalanced braces: MOTION reached while joint {name!r} "
-                                     f"(line {keyword_line}) is still open; expected '}}'")
+                                     f"(line {cur.line}) is still open; expected '}}'")
         else:
             raise BVHError(path, ln, f"joint {name!r}: unexpected {tok!r}; expected OFFSET, CHANNELS, "
                                      "JOINT, End Site or '}'")
-    if offset is None:
-        raise BVHError(path, keyword_line, f"joint {name!r} has no OFFSET")
-    joints[me].offset = offset
-    joints[me].channels = channels
-    joints[me].end_site = end_site
 
 
 def parse_bvh(text: str, path: str = "<bvh>") -> Bvh:
@@ -381,7 +433,7 @@ def parse_bvh(text: str, path: str = "<bvh>") -> Bvh:
     parts = tk.rest_of_line(tok[1])
     if not parts:
         raise BVHError(path, tok[1], "ROOT without a name")
-    _parse_joint(tk, joints, -1, tok[1], " ".join(parts))
+    _parse_hierarchy(tk, joints, tok[1], " ".join(parts))
     extra = tk.peek()
     if extra is not None:
         if extra[0] == "}":
@@ -416,6 +468,10 @@ def parse_bvh(text: str, path: str = "<bvh>") -> Bvh:
         raise BVHError(path, i_ft + 1, f"Frame Time: {v!r} is not a number (seconds per frame)") from None
     if not frame_time > 0 or not np.isfinite(frame_time):
         raise BVHError(path, i_ft + 1, f"Frame Time: {v!r} must be a positive number of seconds")
+    lo, hi = FRAME_TIME_RANGE_S
+    if not lo <= frame_time <= hi:
+        raise BVHError(path, i_ft + 1, f"Frame Time: {v!r} is out of range; expected {lo:g} to {hi:g} "
+                                       f"seconds per frame ({1 / hi:g} to {1 / lo:g} fps)")
 
     nchan = sum(len(j.channels) for j in joints)
     data_lines: list[tuple[int, list[str]]] = []
@@ -447,7 +503,20 @@ def parse_bvh(text: str, path: str = "<bvh>") -> Bvh:
     if not np.all(np.isfinite(motion)):
         r, c = np.argwhere(~np.isfinite(motion))[0]
         raise BVHError(path, data_lines[r][0], f"value {data_lines[r][1][c]!r} in column {c + 1} is not finite")
-    return Bvh(joints=joints, frame_time_s=frame_time, motion=motion, path=path)
+    if motion.size:
+        chans = [(j.name, ch) for j in joints for ch in j.channels]
+        limit = np.array([MAX_ANGLE_DEG if ch.endswith("rotation") else MAX_LENGTH for _, ch in chans])
+        over = np.abs(motion) >= limit[None, :]
+        if over.any():
+            r, c = np.argwhere(over)[0]
+            jn, ch = chans[c]
+            what = f"|angle| < {MAX_ANGLE_DEG:g} degrees" if ch.endswith("rotation") else \
+                f"|x| < {MAX_LENGTH:g} (file units)"
+            raise BVHError(path, data_lines[r][0], f"value {data_lines[r][1][c]!r} in column {c + 1} "
+                                                   f"({jn} {ch}) is out of range; expected {what}")
+    bvh = Bvh(joints=joints, frame_time_s=frame_time, motion=motion, path=path)
+    bvh.lines = {"Frames": i_frames + 1, "Frame Time": i_ft + 1, "MOTION": motion_line + 1}
+    return bvh
 
 
 def read_bvh(path: str | os.PathLike) -> Bvh:
@@ -480,7 +549,7 @@ def format_bvh(bvh: Bvh, precision: int = 10) -> str:
     def vec(v):
         return " ".join(format(float(x), f".{precision}g") for x in v)
 
-    def emit(i: int, depth: int):
+    def head(i: int, depth: int):
         j = bvh.joints[i]
         order.append(i)
         ind = "  " * depth
@@ -489,8 +558,10 @@ def format_bvh(bvh: Bvh, precision: int = 10) -> str:
         out.append(f"{ind}  OFFSET {vec(j.offset)}")
         if j.channels or j.parent < 0:
             out.append(f"{ind}  CHANNELS {len(j.channels)}" + "".join(" " + c for c in j.channels))
-        for c in kids.get(i, []):
-            emit(c, depth + 1)
+
+    def tail(i: int, depth: int):
+        j = bvh.joints[i]
+        ind = "  " * depth
         if j.end_site is not None:
             out.append(f"{ind}  End Site")
             out.append(f"{ind}  {{")
@@ -501,7 +572,16 @@ def format_bvh(bvh: Bvh, precision: int = 10) -> str:
     roots = kids.get(-1, [])
     if len(roots) != 1:
         raise ValueError(f"a BVH needs exactly one root joint, got {len(roots)}")
-    emit(roots[0], 0)
+    # depth first without recursion (any depth): (joint, depth, opened?)
+    todo: list[tuple[int, int, bool]] = [(roots[0], 0, False)]
+    while todo:
+        i, depth, opened = todo.pop()
+        if opened:
+            tail(i, depth)
+            continue
+        head(i, depth)
+        todo.append((i, depth, True))
+        todo.extend((c, depth + 1, False) for c in reversed(kids.get(i, [])))
     out.append("MOTION")
     out.append(f"Frames: {bvh.num_frames}")
     out.append(f"Frame Time: {format(bvh.frame_time_s, '.10g')}")
