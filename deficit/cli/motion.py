@@ -36,9 +36,10 @@ def _guard(fn):
 def motion_info(file: str, preset: str | None = None, mapping: str | None = None) -> dict:
     """Facts about a clip as a JSON-able dict (what `deficit motion info` prints)."""
     from deficit.motion.bvh import read_bvh
-    from deficit.motion.clips import load_motion, resolve_motion_path
+    from deficit.motion.clips import load_motion, require_frames, resolve_motion_path
     from deficit.motion.presets import (
-        REQUIRED_ROLES, ROLES, MappingError, is_humanoid_skeleton, load_mapping_yaml,
+        PRESETS, REQUIRED_ROLES, ROLES, MappingError, _match_preset, detect_preset, is_humanoid_skeleton,
+        load_mapping_yaml, mapping_coverage,
     )
     from deficit.motion.retarget import (
         contact_phases, kinematic_quality, resolve_mapping, retarget,
@@ -46,15 +47,16 @@ def motion_info(file: str, preset: str | None = None, mapping: str | None = None
 
     path = resolve_motion_path(file)
     bvh = read_bvh(path)
+    require_frames(bvh)
     info: dict = {
         "file": path, "frames": bvh.num_frames, "fps": round(bvh.fps, 6), "duration_s": round(bvh.duration_s, 4),
         "num_joints": len(bvh.joints), "num_channels": bvh.num_channels, "joints": bvh.names,
     }
     if is_humanoid_skeleton(bvh.names) and preset is None and mapping is None:
         traj = load_motion(path)
-        info.update(preset="humanoid", mapping_coverage={"required": len(REQUIRED_ROLES),
-                                                         "mapped": len(REQUIRED_ROLES), "unmapped": []},
-                    up_axis="+Y", forward_axis="+X", unit="m", scale=1.0)
+        _, own = detect_preset(bvh.names)
+        info.update(preset="humanoid", mapping_coverage=mapping_coverage(own, bvh.names),
+                    up_axis="+Y", forward_axis="+X", unit="m", scale=1.0, skipped_frames=0)
     else:
         m, opts = (None, {})
         if mapping:
@@ -62,22 +64,25 @@ def motion_info(file: str, preset: str | None = None, mapping: str | None = None
         try:
             used, mm = resolve_mapping(bvh, preset, m, mapping, opts.get("lines"))
         except MappingError as e:
-            from deficit.motion.presets import detect_preset
-
-            used, mm = (preset or "user") if (preset or m) else detect_preset(bvh.names)[0], {}
-            info.update(preset=used, mapping_coverage={"required": len(REQUIRED_ROLES),
-                                                       "mapped": len(REQUIRED_ROLES) - len(e.unmapped),
-                                                       "unmapped": e.unmapped}, error=str(e))
+            # coverage of the mapping that was tried (a user mapping's joints missing from the file are unmapped)
+            if m is not None:
+                used, tried = "user", m
+            elif preset is not None:
+                used, tried = preset, (_match_preset(PRESETS[preset], bvh.names) if preset in PRESETS else {})
+            else:
+                used, tried = detect_preset(bvh.names)
+            info.update(preset=used, mapping_coverage=mapping_coverage(tried, bvh.names), error=str(e))
             return info
         res = retarget(bvh, preset=preset, mapping=m, up_axis=opts.get("up_axis"),
-                       forward_axis=opts.get("forward_axis"))
+                       forward_axis=opts.get("forward_axis"), mapping_file=mapping, mapping_lines=opts.get("lines"))
         traj = res.traj
         info.update(
             preset=used,
-            mapping_coverage={"required": len(REQUIRED_ROLES), "mapped": sum(r in mm for r in REQUIRED_ROLES),
-                              "unmapped": [], "optional_mapped": [r for r in ROLES if r in mm and r not in REQUIRED_ROLES]},
+            mapping_coverage={**mapping_coverage(mm, bvh.names),
+                              "optional_mapped": [r for r in ROLES if r in mm and r not in REQUIRED_ROLES]},
             mapping=mm, up_axis=res.up_axis, forward_axis=res.forward_axis, unit=res.unit,
             scale=round(res.scale, 6), source_gait=res.source_gait, retargeted_gait=res.target_gait,
+            skipped_frames=res.skipped_frames,
         )
     q = kinematic_quality(traj, traj.contacts)
     info["contacts"] = {
@@ -89,11 +94,22 @@ def motion_info(file: str, preset: str | None = None, mapping: str | None = None
     return info
 
 
+def _json_safe(x):
+    """NaN (e.g. the stride of a clip without steps) as null: strict JSON has no NaN."""
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, float) and x != x:
+        return None
+    return x
+
+
 @app.command("info")
 def info_cmd(
     file: str = typer.Argument(..., help=_FILE_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a summary."),
-    preset: Optional[str] = typer.Option(None, help="Force a naming preset: cmu, motionbuilder, mixamo."),
+    preset: Optional[str] = typer.Option(None, help="Force a naming preset: cmu, motionbuilder, mixamo, daz."),
     mapping: Optional[Path] = typer.Option(None, help="YAML mapping file (role: source joint name)."),
 ):
     """Frames, fps, duration, joints, detected preset, mapping coverage and foot-contact phases.
@@ -102,7 +118,9 @@ def info_cmd(
     """
     info = _guard(lambda: motion_info(file, preset, str(mapping) if mapping else None))
     if as_json:
-        typer.echo(json.dumps(info, indent=2, default=float))
+        typer.echo(json.dumps(_json_safe(info), indent=2, default=float))
+        if "error" in info:  # as in the text output: the clip cannot be retargeted as mapped
+            raise typer.Exit(code=1)
         return
     cov = info["mapping_coverage"]
     typer.echo(f"{info['file']}: {info['frames']} frames at {info['fps']:g} fps = {info['duration_s']:.3f} s, "
@@ -114,6 +132,9 @@ def info_cmd(
         raise typer.Exit(code=1)
     typer.echo(f"axes: up {info['up_axis']}, forward {info['forward_axis']}; unit {info['unit']}, "
                f"scale {info['scale']:g} m/unit; loop: {info['loop']}")
+    if info.get("skipped_frames"):
+        typer.echo("frame 0 skipped: a reference T-pose before the capture (as CMU conversions add), "
+                   "not part of the motion")
     for foot in ("right_foot", "left_foot"):
         ph = info["contacts"][foot]
         typer.echo(f"{foot} contact: " + (", ".join(f"{a:.2f}-{b:.2f}s" for a, b in ph) or "none"))
@@ -127,7 +148,7 @@ def info_cmd(
 def retarget_cmd(
     file: str = typer.Argument(..., help=_FILE_HELP),
     out: Path = typer.Option(..., "-o", "--out", help="Output BVH on the character's skeleton."),
-    preset: Optional[str] = typer.Option(None, help="Force a naming preset: cmu, motionbuilder, mixamo."),
+    preset: Optional[str] = typer.Option(None, help="Force a naming preset: cmu, motionbuilder, mixamo, daz."),
     mapping: Optional[Path] = typer.Option(None, help="YAML mapping file (role: source joint name)."),
     fps: Optional[float] = typer.Option(None, help="Resample to this rate (e.g. 30, the control rate)."),
     ground: str = typer.Option("per_frame", help="Feet on the ground: per_frame, constant or none."),

@@ -78,13 +78,40 @@ def _mark_loop(traj: ReferenceTrajectory, tol_rad: float = 0.02, min_travel_m: f
     return traj
 
 
+def require_frames(bvh) -> None:
+    """BVHError (file, the Frames: line) for a clip without frames: nothing to retarget or track."""
+    if bvh.num_frames == 0:
+        raise BVHError(bvh.path, bvh.lines.get("Frames"), "Frames: 0: the clip has no frames; expected 1 or more")
+
+
+def _first_seconds(traj: ReferenceTrajectory, max_duration_s: float) -> ReferenceTrajectory:
+    """The first max_duration_s (+ WINDOW_PAD_S) seconds of a non-looping clip: its frames, unchanged."""
+    from .retarget import WINDOW_PAD_S
+
+    keep = int(np.ceil((float(max_duration_s) + WINDOW_PAD_S) * traj.fps)) + 1
+    if traj.loop or keep >= traj.num_frames:
+        return traj
+    keep = max(keep, 2)
+    out = ReferenceTrajectory(
+        name=traj.name, fps=traj.fps, root_pos=traj.root_pos[:keep].copy(), root_quat=traj.root_quat[:keep].copy(),
+        joint_q={k: v[:keep].copy() for k, v in traj.joint_q.items()}, loop=False, source=traj.source,
+        cycle_offset_m=traj.cycle_offset_m, contacts=None if traj.contacts is None else traj.contacts[:keep].copy())
+    out.clip_duration_s = traj.duration_s
+    return out
+
+
 def load_motion(name_or_path: str | os.PathLike, fps: float | None = None, preset: str | None = None,
-                mapping: str | os.PathLike | None = None, ground: str = "per_frame") -> ReferenceTrajectory:
+                mapping: str | os.PathLike | None = None, ground: str = "per_frame",
+                max_duration_s: float | None = None) -> ReferenceTrajectory:
     """A built-in clip name ('walk' | 'balance' | 'jumping_jack') or a file -> ReferenceTrajectory.
 
     fps      resample to this rate (frames per second); None keeps the clip's rate
-    preset   force a naming preset for retargeting (cmu | motionbuilder | mixamo); None = detect
+    preset   force a naming preset for retargeting (cmu | motionbuilder | mixamo | daz); None = detect
     mapping  a YAML mapping file (role: source joint) for skeletons no preset covers
+    max_duration_s   only the frames an episode of this length needs: a non-looping clip longer than
+             max_duration_s + 1 s is cut there *before* retargeting (the whole file is still read
+             and checked); `clip_duration_s` then keeps the whole clip's duration. Looping clips
+             are always whole (they repeat). None = the whole clip.
     A BVH on the humanoid's own skeleton (as written by `trajectory_to_bvh`) is read without
     retargeting, so it round-trips losslessly. Raises MotionError, BVHError or MappingError.
     """
@@ -92,17 +119,22 @@ def load_motion(name_or_path: str | os.PathLike, fps: float | None = None, prese
 
     path = resolve_motion_path(name_or_path)
     base = os.path.splitext(os.path.basename(path))[0]
+    if max_duration_s is not None and not float(max_duration_s) > 0:
+        raise ValueError(f"max_duration_s must be a positive number of seconds, got {max_duration_s!r}")
+    clip_duration_s = None
     if path.lower().endswith(".txt"):
         from .deepmimic import load_deepmimic_motion
 
         traj = load_deepmimic_motion(path)
     else:
         bvh = read_bvh(path)
-        if bvh.num_frames == 0:
-            raise BVHError(path, None, "the clip has no frames; expected Frames: 1 or more")
+        require_frames(bvh)
         if is_humanoid_skeleton(bvh.names) and mapping is None and preset is None:
             traj = humanoid_bvh_to_trajectory(bvh, name=base)
             traj = _mark_loop(traj)  # by content only, whatever the clip is called
+            if max_duration_s is not None:
+                traj = _first_seconds(traj, max_duration_s)
+                clip_duration_s = traj.clip_duration_s
         else:
             m, opts = (None, {})
             lines = None
@@ -111,10 +143,14 @@ def load_motion(name_or_path: str | os.PathLike, fps: float | None = None, prese
                 lines = opts.get("lines")
             res = retarget(bvh, preset=preset, mapping=m, ground=ground, up_axis=opts.get("up_axis"),
                            forward_axis=opts.get("forward_axis"), name=base,
-                           mapping_file=os.fspath(mapping) if mapping else None, mapping_lines=lines)
+                           mapping_file=os.fspath(mapping) if mapping else None, mapping_lines=lines,
+                           max_duration_s=max_duration_s)
             traj = res.traj
+            if res.source_frames < bvh.num_frames - res.skipped_frames:
+                clip_duration_s = (bvh.num_frames - res.skipped_frames - 1) * bvh.frame_time_s
     if fps is not None and abs(float(fps) - traj.fps) > 1e-9:
         traj = traj.resample(float(fps))
+    traj.clip_duration_s = clip_duration_s
     if traj.contacts is None:
         pts = sole_points(traj)
         traj.contacts = np.stack([detect_contacts(pts[f], traj.fps, ground_y=0.0) for f in FEET], axis=1)

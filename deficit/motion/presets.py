@@ -15,7 +15,8 @@ drives one humanoid segment (or, for the optional roles, marks where a bone ends
     {side}_wrist        hand joint (optional if the forearm has an End Site)
 
 Presets: CMU/cgspeed (no prefix), MotionBuilder (`Character1_` prefix, any digit), Mixamo
-(`mixamorig:` prefix), and `humanoid` (the character's own skeleton, URDF joint names).
+(`mixamorig:` prefix), Daz/Poser (`hip, abdomen, chest, rShldr, rThigh, rShin, rFoot`, ...), and
+`humanoid` (the character's own skeleton, URDF joint names).
 A user mapping is a YAML file of `role: source joint name` lines (optionally under `joints:`),
 with optional `up_axis` (e.g. "+Y"), `forward_axis` and `name`.
 """
@@ -77,11 +78,37 @@ class Preset:
     candidates: dict[str, list[str]] = field(default_factory=lambda: dict(_BASE))
 
 
+# Daz / Poser: hip, abdomen, chest, neck, head, {s}Collar, {s}Shldr, {s}ForeArm, {s}Hand, {s}Buttock,
+# {s}Thigh, {s}Shin, {s}Foot (s = r | l), as in Poser and DAZ Studio exports and the "Daz-friendly"
+# BVH conversion of the CMU database; Genesis 3/8 split some bones into Bend + Twist (lThighBend,
+# lShldrBend, lForearmBend) and the spine into Lower/Upper: the Bend joint drives the segment (the
+# Twist joint's rotation is not transferred) and the upper spine/neck joint the chest/neck.
+_DAZ = {
+    "root": ["hip", "Hip", "hips"],
+    "chest": ["chestUpper", "chest", "Chest", "chestLower", "abdomen2", "abdomenUpper"],
+    "neck": ["neckLower", "neck", "Neck", "neckUpper"],
+    "head": ["head", "Head"],
+}
+_DAZ_LIMB = {
+    "hip": ["{s}Thigh", "{s}ThighBend"],
+    "knee": ["{s}Shin"],
+    "ankle": ["{s}Foot"],
+    "toe": ["{s}Toe", "{s}Toes", "{s}Metatarsals"],
+    "shoulder": ["{s}Shldr", "{s}ShldrBend"],
+    "elbow": ["{s}ForeArm", "{s}ForearmBend", "{s}Forearm"],
+    "wrist": ["{s}Hand"],
+}
+for _side, _s in (("right", "r"), ("left", "l")):
+    for _role, _cands in _DAZ_LIMB.items():
+        _DAZ[f"{_side}_{_role}"] = [c.format(s=_s) for c in _cands]
+
 PRESETS: dict[str, Preset] = {
     "cmu": Preset("cmu", "CMU / cgspeed naming (Hips, LeftUpLeg, LeftLeg, LeftFoot, Spine1, LeftArm, ...)", ""),
     "motionbuilder": Preset("motionbuilder", "MotionBuilder naming (Character1_Hips, Character1_LeftUpLeg, ...)",
                             r"Character\d*_"),
     "mixamo": Preset("mixamo", "Mixamo naming (mixamorig:Hips, mixamorig:LeftUpLeg, ...)", r"mixamorig\d*[:_]"),
+    "daz": Preset("daz", "Daz / Poser naming (hip, abdomen, chest, neck, head, rShldr, rForeArm, rThigh, rShin, "
+                         "rFoot, ...)", "", dict(_DAZ)),
 }
 
 # the humanoid's own skeleton: URDF joint names drive themselves (no retargeting)
@@ -141,6 +168,18 @@ def missing_roles(mapping: dict[str, str]) -> list[str]:
     if "neck" not in mapping and "head" not in mapping:
         miss.append("neck|head")
     return miss
+
+
+# what a mapping must cover: the required roles and one of neck / head (13 in all)
+REQUIRED_GROUPS: tuple[str, ...] = REQUIRED_ROLES + ("neck|head",)
+
+
+def mapping_coverage(mapping: dict[str, str], names: list[str] | None = None) -> dict:
+    """{"required": 13, "mapped": 0..13, "unmapped": [...]}: roles mapped to joints of the file
+    (`names`; a role naming a joint the file lacks is unmapped)."""
+    have = {r: j for r, j in mapping.items() if names is None or j in names}
+    miss = missing_roles(have)
+    return {"required": len(REQUIRED_GROUPS), "mapped": len(REQUIRED_GROUPS) - len(miss), "unmapped": miss}
 
 
 def load_mapping_yaml(path: str | os.PathLike) -> tuple[dict[str, str], dict]:

@@ -271,6 +271,9 @@ def kinematic_quality(traj: ReferenceTrajectory, contacts: np.ndarray | None = N
     )
 
 
+MIN_STEP_S = 0.15  # fastest steps counted: 400 steps/min (sprinting is ~200)
+
+
 def gait_metrics(foot_pos: dict[str, np.ndarray], contacts: np.ndarray, fps: float) -> dict:
     """Stride length (m) and cadence (steps/min) from foot positions {foot: (T, 3)} and (T, 2) contacts.
 
@@ -290,7 +293,9 @@ def gait_metrics(foot_pos: dict[str, np.ndarray], contacts: np.ndarray, fps: flo
     phases.sort(key=lambda x: x[0])
     steps, gaps = [], []
     for (t0, k0, p0), (t1, k1, p1) in zip(phases, phases[1:]):
-        if k0 != k1:
+        # a step is a contact of the other foot at least MIN_STEP_S later: both feet down together
+        # (standing still: two phases with the same middle) is no step and no cadence
+        if k0 != k1 and t1 - t0 >= MIN_STEP_S:
             steps.append(float(np.linalg.norm(p1 - p0)))
             gaps.append(t1 - t0)
     return {
@@ -318,6 +323,8 @@ class RetargetResult:
     contacts: np.ndarray | None = None
     source_gait: dict = field(default_factory=dict)
     target_gait: dict = field(default_factory=dict)
+    skipped_frames: int = 0  # leading source frames dropped (a converter's reference T-pose, frame 0)
+    source_frames: int = 0  # source frames retargeted (after the skip; fewer than the clip with max_duration_s)
 
 
 _AXES = {"+X": (1, 0, 0), "-X": (-1, 0, 0), "+Y": (0, 1, 0), "-Y": (0, -1, 0), "+Z": (0, 0, 1), "-Z": (0, 0, -1)}
@@ -349,14 +356,23 @@ def _frame(primary: np.ndarray, secondary: np.ndarray) -> np.ndarray:
     return np.stack([a, b, np.cross(a, b)], axis=1)
 
 
+# metres per file unit of the units BVH files come in; "asf" is the CMU database's ASF unit
+# (0.0254 / 0.45 m: cgspeed's BVH conversions keep it, so their lengths are neither cm nor inches)
+UNITS_M = {"m": 1.0, "asf": 0.0254 / 0.45, "inch": 0.0254, "cm": 0.01, "mm": 0.001}
+HUMAN_LEG_M = 0.8  # hip joint to ankle of an adult, thigh + shank (the humanoid: 0.831 m)
+UNIT_TOLERANCE = 2.5  # leg lengths within this factor of HUMAN_LEG_M in some unit are labelled with it
+
+
 def guess_unit(leg_length: float) -> str:
-    """Unit of a skeleton from its leg length (hip to ankle); the scale comes from the leg ratio anyway."""
-    for unit, lo, hi in (("m", 0.3, 2.0), ("dm", 3.0, 20.0), ("cm", 30.0, 200.0), ("mm", 300.0, 2000.0)):
-        if lo <= leg_length <= hi:
-            return unit
-    if 20.0 < leg_length < 30.0:
-        return "inch"
-    return "unknown"
+    """Unit of a skeleton from its leg length (hip to ankle, file units): the unit in which the leg is
+    closest to an adult's 0.8 m (nearest on a log scale, so cm / inch / ASF, a factor 2.54 and 2.2
+    apart, are told apart: 84 -> cm, 33 -> inch, 15 -> asf), "unknown" when no unit gives a leg
+    within a factor 2.5 of it. Informative only: the scale comes from the leg ratio anyway."""
+    if not (leg_length > 0 and np.isfinite(leg_length)):
+        return "unknown"
+    dist = {u: abs(np.log(leg_length * m / HUMAN_LEG_M)) for u, m in UNITS_M.items()}
+    best = min(dist, key=dist.get)
+    return best if dist[best] <= np.log(UNIT_TOLERANCE) else "unknown"
 
 
 def resolve_mapping(bvh: Bvh, preset: str | None = None, mapping: dict[str, str] | None = None,
@@ -390,30 +406,90 @@ def resolve_mapping(bvh: Bvh, preset: str | None = None, mapping: dict[str, str]
     return used, m
 
 
+REFERENCE_POSE_JUMP_DEG = 30.0  # a leading frame this far (and REFERENCE_POSE_RATIO x) from the next is a T-pose
+REFERENCE_POSE_RATIO = 2.5
+REFERENCE_POSE_WINDOW_S = 4.0  # the jump is compared with the clip's first seconds only
+WINDOW_PAD_S = 1.0  # max_duration_s: frames retargeted past the requested end (ground, contacts, filters)
+
+
+def leading_reference_pose(bvh: Bvh, joints: list[int]) -> bool:
+    """True when frame 0 is a reference pose prepended to the capture, not part of it.
+
+    The CMU database in cgspeed's conversions starts every clip with a T-pose added by the
+    converter, then jumps to the first captured frame (80 degrees in one 1/120 s frame). Frame 0
+    counts as such when the largest rotation change of the given joints from frame 0 to frame 1
+    exceeds REFERENCE_POSE_JUMP_DEG and REFERENCE_POSE_RATIO times the largest change between any
+    two later consecutive frames (within the first REFERENCE_POSE_WINDOW_S seconds, so the answer
+    does not depend on how much of the clip is retargeted). Measured: CMU 35_02 83 deg vs 21 deg
+    later, 13_40 79 vs 16; the 7 MASS clips 1.6-4.4 vs 5-80 (never).
+    """
+    n = min(bvh.num_frames, 1 + int(np.ceil(REFERENCE_POSE_WINDOW_S * bvh.fps)))
+    if n < 4:
+        return False
+    head = bvh.frames(0, n)
+    jump = np.zeros(n - 1)
+    for i in joints:
+        R = head.local_rotations(i)
+        jump = np.maximum(jump, np.degrees((R[1:] * R[:-1].inv()).magnitude()))
+    return bool(jump[0] > max(REFERENCE_POSE_JUMP_DEG, REFERENCE_POSE_RATIO * float(jump[1:].max())))
+
+
 def retarget(bvh: Bvh, preset: str | None = None, mapping: dict[str, str] | None = None,
              fps: float | None = None, ground: str = "per_frame", up_axis: str | None = None,
              forward_axis: str | None = None, name: str | None = None, mapping_file: str | None = None,
-             mapping_lines: dict | None = None) -> RetargetResult:
+             mapping_lines: dict | None = None, skip_reference_pose: bool = True,
+             max_duration_s: float | None = None) -> RetargetResult:
     """Retarget a BVH clip onto the humanoid (see the module docstring for the method).
 
-    preset   None = detect; or "cmu" | "motionbuilder" | "mixamo"
+    preset   None = detect; or "cmu" | "motionbuilder" | "mixamo" | "daz"
     mapping  role -> source joint name (overrides preset), see presets.ROLES
     fps      resample to this rate (None = keep the clip's rate)
     ground   "per_frame" (feet in contact on y = 0 every frame), "constant" (one height shift) or "none"
     up_axis, forward_axis   e.g. "+Y", "+Z" to override detection
+    skip_reference_pose     drop frame 0 when it is a converter's T-pose (`leading_reference_pose`)
+    max_duration_s          retarget only the clip's first max_duration_s + WINDOW_PAD_S seconds
+                            (after the skip): the frames an episode that long needs. None = all.
     """
     spec = humanoid_spec()
     used, m = resolve_mapping(bvh, preset, mapping, mapping_file, mapping_lines)
     idx = {r: bvh.index(j) for r, j in m.items()}
+    where = bvh.path or "clip"
+    skipped = 0
+    if skip_reference_pose and leading_reference_pose(bvh, sorted(set(idx.values()))):
+        bvh, skipped = bvh.frames(1), 1
+    if max_duration_s is not None:
+        keep = int(np.ceil((float(max_duration_s) + WINDOW_PAD_S) * bvh.fps)) + 1
+        if keep < bvh.num_frames:
+            bvh = bvh.frames(0, max(keep, 2))
     rest = bvh.rest_positions()
     J = bvh.joints
 
     def rest_pos(role):
         return rest[idx[role]]
 
+    # zero-length bones (CMU's LHipJoint, LowerBack, Neck, LeftShoulder: OFFSET 0 0 0) end nowhere:
+    # a bone's end is the first joint below it that lies a non-zero distance away
+    size = float(np.max(np.linalg.norm(rest - rest[0], axis=1))) if len(rest) else 0.0
+    eps = 1e-6 * max(size, 1e-9)
+
+    def ends_below(k: int) -> list[np.ndarray]:
+        """Rest positions ending joint k's bone: its children (through zero-length ones) and End Sites."""
+        out, todo = [], [k]
+        while todo:  # no recursion: chains of zero-length bones may be long
+            i = todo.pop()
+            es = J[i].end_site
+            if es is not None and np.linalg.norm(rest[i] + es - rest[k]) > eps:
+                out.append(rest[i] + es)
+            for c in bvh.children(i):
+                if np.linalg.norm(rest[c] - rest[k]) > eps:
+                    out.append(rest[c])
+                else:
+                    todo.append(c)
+        return out
+
     def bone_end(role) -> np.ndarray | None:
         for r in BONE_END.get(role, []):
-            if r in idx:
+            if r in idx and np.linalg.norm(rest_pos(r) - rest_pos(role)) > eps:
                 return rest_pos(r)
         es = J[idx[role]].end_site
         if es is not None and np.linalg.norm(es) > 1e-9:
@@ -421,6 +497,9 @@ def retarget(bvh: Bvh, preset: str | None = None, mapping: dict[str, str] | None
         kids = [k for k in bvh.children(idx[role]) if np.linalg.norm(J[k].offset) > 1e-6]
         if len(kids) == 1:
             return rest[kids[0]]
+        below = ends_below(idx[role])
+        if len(below) == 1:
+            return below[0]
         return None
 
     # 1. axes
@@ -428,12 +507,20 @@ def retarget(bvh: Bvh, preset: str | None = None, mapping: dict[str, str] | None
     if up_axis:
         up = np.array(_AXES[up_axis.upper()], dtype=float)
     else:
-        up = _snap(rest_pos(head_role) - rest_pos("root"))
+        v = rest_pos(head_role) - rest_pos("root")
+        if not np.linalg.norm(v) > eps:
+            raise MappingError(f"{where}: {m[head_role]!r} ({head_role}) and {m['root']!r} (root) are at the same "
+                               "place in the rest pose: the up axis cannot be detected; give up_axis (e.g. +Y) "
+                               "in a --mapping file")
+        up = _snap(v)
     right = rest_pos("right_hip") - rest_pos("left_hip")
     right -= np.dot(right, up) * up
     if np.linalg.norm(right) < 1e-9:
         right = rest_pos("right_shoulder") - rest_pos("left_shoulder")
         right -= np.dot(right, up) * up
+    if not np.linalg.norm(right) > eps:
+        raise MappingError(f"{where}: the left and right hips (and shoulders) are at the same place in the rest "
+                           "pose: the facing cannot be detected; give forward_axis in a --mapping file")
     right = _snap(right)
     if forward_axis:
         fwd = np.array(_AXES[forward_axis.upper()], dtype=float)
@@ -486,7 +573,13 @@ def retarget(bvh: Bvh, preset: str | None = None, mapping: dict[str, str] | None
                 raise MappingError(f"{bvh.path or 'clip'}: cannot tell the direction of bone {m[role]!r} "
                                    f"(role {role}): map the next joint or give it an End Site")
             d = end - rest_pos(role)
-            A_src, A_tgt = _frame(C @ d, X), _frame(tgt_dir[seg], X)
+            try:
+                A_src = _frame(C @ d, X)
+            except ValueError:
+                raise MappingError(f"{where}: bone {m[role]!r} (role {role}) points straight forward in the rest "
+                                   "pose: its twist cannot be told; check the mapping or up_axis/forward_axis") \
+                    from None
+            A_tgt = _frame(tgt_dir[seg], X)
         offsets[seg] = A_src @ A_tgt.T
     seg_role = {seg: (role if role in idx else "neck") for seg, role in SEGMENT_ROLE.items()}
 
@@ -536,11 +629,16 @@ def retarget(bvh: Bvh, preset: str | None = None, mapping: dict[str, str] | None
     traj.contacts = contacts
     q = kinematic_quality(traj, contacts)
     tgt_feet = {f: pts[f].mean(axis=1) for f in FEET}
+    arrays = [traj.root_pos, traj.root_quat] + list(traj.joint_q.values())
+    if not all(np.isfinite(a).all() for a in arrays):  # cannot happen for files bvh.py accepts: say so if it does
+        raise MappingError(f"{where}: retargeting gave non-finite values (degenerate rest pose?); "
+                           "check the mapping and the OFFSETs")
     res = RetargetResult(
         traj=traj, preset=used, mapping=m, up_axis=_axis_name(up), forward_axis=_axis_name(fwd), scale=scale,
         unit=guess_unit(src_leg), source_leg_length=src_leg, quality=q, contacts=contacts,
         source_gait=gait_metrics(src_feet, src_contacts, _snap_fps(bvh.fps)),
-        target_gait=gait_metrics(tgt_feet, contacts, traj.fps),
+        target_gait=gait_metrics(tgt_feet, contacts, traj.fps), skipped_frames=skipped,
+        source_frames=bvh.num_frames,
     )
     return res
 

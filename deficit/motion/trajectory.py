@@ -46,6 +46,9 @@ class ReferenceTrajectory:
     source: str = ""
     cycle_offset_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     contacts: np.ndarray | None = None  # (T, 2) bool: right foot, left foot on the ground
+    # the whole clip's duration when only its beginning was loaded (clips.load_motion(max_duration_s=));
+    # None: the trajectory is the whole clip
+    clip_duration_s: float | None = None
 
     @property
     def num_frames(self) -> int:
@@ -136,7 +139,7 @@ class ReferenceTrajectory:
             name=self.name, fps=fps, root_pos=root_pos, root_quat=_continuous(root_quat),
             joint_q={k: (_continuous(v) if v.ndim == 2 else v) for k, v in joints.items()},
             loop=self.loop, source=self.source, cycle_offset_m=np.array(self.cycle_offset_m, dtype=float),
-            contacts=contacts,
+            contacts=contacts, clip_duration_s=self.clip_duration_s,
         )
 
     def velocities(self) -> dict:
@@ -182,9 +185,19 @@ class ReferenceTrajectory:
 def _continuous(q: np.ndarray) -> np.ndarray:
     """Flip quaternion signs so consecutive frames lie in the same hemisphere. (T, 4) -> (T, 4)."""
     q = np.array(q, dtype=float, copy=True)
-    for i in range(1, len(q)):
-        if np.dot(q[i], q[i - 1]) < 0:
-            q[i] = -q[i]
+    if len(q) < 2:
+        return q
+    # The loop "flip q[i] when q[i] . q[i-1] < 0, q[i-1] already flipped" without a Python loop over
+    # frames: negating a quaternion negates its dot products exactly, so frame i is flipped iff an odd
+    # number of the input's products d[k] = q[k] . q[k-1] are negative for k since the last frame
+    # whose product is 0 (or NaN), where the loop leaves the frame as it is.
+    T = len(q)
+    d = np.einsum("ij,ij->i", q[1:], q[:-1])
+    neg = np.concatenate([[0], np.cumsum(d < 0)])
+    reset = np.concatenate([[True], (d == 0) | np.isnan(d)])
+    last = np.maximum.accumulate(np.where(reset, np.arange(T), 0))
+    flip = (neg - neg[last]) % 2 == 1
+    q[flip] = -q[flip]
     return q
 
 
