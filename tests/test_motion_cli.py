@@ -44,7 +44,8 @@ def test_info_and_retarget_cmu(tmp_path):
     assert r.exit_code == 0, r.output
     info = json.loads(r.output)
     assert info["preset"] == "cmu" and info["up_axis"] == "+Z" and info["unit"] == "cm"
-    assert info["mapping_coverage"]["mapped"] == info["mapping_coverage"]["required"] == 12
+    # 13 = root, chest, 5 joints per side and a neck or head
+    assert info["mapping_coverage"]["mapped"] == info["mapping_coverage"]["required"] == 13
     out = tmp_path / "out.bvh"
     r = runner.invoke(app, ["retarget", str(src), "-o", str(out)])
     assert r.exit_code == 0, r.output

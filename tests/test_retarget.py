@@ -23,21 +23,26 @@ ZYX = ("Zrotation", "Yrotation", "Xrotation")
 def cmu_fixture(prefix: str = "", rename: dict | None = None, arm_down_deg: float = 0.0) -> Bvh:
     """A CMU-named T-pose skeleton, Z up, facing +Y (right = +X), cm, 3 frames of known angles.
 
+    As in the CMU database's BVH conversions, LHipJoint, RHipJoint, LowerBack, Neck and the
+    shoulders are zero-length bones (OFFSET 0 0 0; the next joint carries the offset).
     frame 0: rest (T-pose); frame 1: right knee flexed 40, left hip flexed 30, right arm lowered
     to the side, left elbow flexed 60, root moved 50 cm forward; frame 2: root yawed 90 left.
     """
     rename = rename or {}
     spec = [  # name, parent, offset
         ("Hips", None, (0, 0, 90)),
-        ("Spine", "Hips", (0, 0, 10)), ("Spine1", "Spine", (0, 0, 20)), ("Neck", "Spine1", (0, 0, 22)),
-        ("Head", "Neck", (0, 0, 8)),
-        ("LeftShoulder", "Spine1", (-3, 0, 18)), ("LeftArm", "LeftShoulder", (-15, 0, 0)),
+        ("LowerBack", "Hips", (0, 0, 0)),
+        ("Spine", "LowerBack", (0, 0, 10)), ("Spine1", "Spine", (0, 0, 20)), ("Neck", "Spine1", (0, 0, 0)),
+        ("Neck1", "Neck", (0, 0, 22)), ("Head", "Neck1", (0, 0, 8)),
+        ("LeftShoulder", "Spine1", (0, 0, 0)), ("LeftArm", "LeftShoulder", (-18, 0, 18)),
         ("LeftForeArm", "LeftArm", (-28, 0, 0)), ("LeftHand", "LeftForeArm", (-25, 0, 0)),
-        ("RightShoulder", "Spine1", (3, 0, 18)), ("RightArm", "RightShoulder", (15, 0, 0)),
+        ("RightShoulder", "Spine1", (0, 0, 0)), ("RightArm", "RightShoulder", (18, 0, 18)),
         ("RightForeArm", "RightArm", (28, 0, 0)), ("RightHand", "RightForeArm", (25, 0, 0)),
-        ("LeftUpLeg", "Hips", (-9, 0, -5)), ("LeftLeg", "LeftUpLeg", (0, 0, -42)),
+        ("LHipJoint", "Hips", (0, 0, 0)),
+        ("LeftUpLeg", "LHipJoint", (-9, 0, -5)), ("LeftLeg", "LeftUpLeg", (0, 0, -42)),
         ("LeftFoot", "LeftLeg", (0, 0, -42)), ("LeftToeBase", "LeftFoot", (0, 12, -6)),
-        ("RightUpLeg", "Hips", (9, 0, -5)), ("RightLeg", "RightUpLeg", (0, 0, -42)),
+        ("RHipJoint", "Hips", (0, 0, 0)),
+        ("RightUpLeg", "RHipJoint", (9, 0, -5)), ("RightLeg", "RightUpLeg", (0, 0, -42)),
         ("RightFoot", "RightLeg", (0, 0, -42)), ("RightToeBase", "RightFoot", (0, 12, -6)),
     ]
     ends = {"Head": (0, 0, 15), "LeftHand": (-8, 0, 0), "RightHand": (8, 0, 0), "LeftToeBase": (0, 5, 0),
