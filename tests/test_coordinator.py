@@ -26,7 +26,7 @@ def test_static_optimization_reaches_feasible_torques(layer, problem):
     so = StaticOptimization(28, layer.M, max_iter=200)
     out = so.solve(tau, G, cap, pas)
     assert np.all(out.activation >= 0) and np.all(out.activation <= 1)
-    assert np.linalg.norm(out.torque - tau) / np.linalg.norm(tau) < 1e-3
+    assert np.linalg.norm(out.torque - tau) / np.linalg.norm(tau) < 1e-5  # measured 2e-7 (the ridge term)
     # least effort: never more activation (sum of squares) than the activations that made tau
     assert out.activation @ out.activation <= a_true @ a_true + 1e-6
 
@@ -65,10 +65,27 @@ def test_weakened_muscles_work_harder(character, layer, problem):
     gm = [names.index(m) for m in character.resolve("gluteus_medius", "right")]
     s[gm] = 0.6
     so.reset()
-    a_weak = so.solve(tau, G, cap * s, pas * s).activation
-    assert a_weak[gm].mean() > a_full[gm].mean()
+    out = so.solve(tau, G, cap * s, pas * s)
+    # the demand is still met (measured relative error 1.2e-6), by working harder: gluteus medius mean
+    # 0.171 -> 0.215 and each other right hip abductor (gluteus minimus x2, TFL) +0.058..+0.069
+    # (measured); bounds at about half
+    assert np.linalg.norm(out.torque - tau) < 1e-4 * 25.0
+    a_weak = out.activation
+    assert a_weak[gm].mean() - a_full[gm].mean() > 0.02
     others = [names.index(m) for m in character.resolve("hip_abductors", "right") if names.index(m) not in gm]
-    assert (a_weak[others] - a_full[others]).max() > 1e-4
+    assert len(others) == 3 and np.all(a_weak[others] - a_full[others] > 0.03), a_weak[others] - a_full[others]
+
+
+class _NoActivation:
+    """A coordinator that activates nothing: the torque is the passive muscles' alone."""
+
+    def reset(self):
+        pass
+
+    def solve(self, tau_des, G, capacity, passive, lower=None, upper=None):
+        from deficit.control.coordinator import CoordinatorOutput
+
+        return CoordinatorOutput(activation=np.zeros(G.shape[1]), torque=G @ passive)
 
 
 def test_network_learns_to_coordinate(character, layer):
@@ -85,9 +102,12 @@ def test_network_learns_to_coordinate(character, layer):
         Ts.append(G @ (rng.uniform(0, 0.3, layer.M) * st.active_capacity_n + st.passive_n))
     data = Dataset(np.array(Gs), np.array(Ls), np.array(Ts))
     net, info = train_network(character, data, epochs=10, batch=32, hidden=(64,))
-    assert info["loss_history"][-1] < 0.5 * info["loss_history"][0]
+    # measured: the loss falls to 0.078 of its first epoch's; the network's realization error is 0.46
+    # where activating nothing (passive torques only) gives 1.00
+    assert info["loss_history"][-1] < 0.15 * info["loss_history"][0]
     err = realization_error(net, character, data, n=50, weakened=False)
-    assert err < 0.6, err
+    zero = realization_error(_NoActivation(), character, data, n=50, weakened=False)
+    assert err < 0.6 * zero, (err, zero)
     # round trip through the state dict
     net2 = NetworkCoordinator.from_config(character, net.config(), net.state_dict())
     x = (data.tau_des[0], np.zeros((28, layer.M)), np.ones(layer.M), np.zeros(layer.M))

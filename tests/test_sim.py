@@ -15,17 +15,24 @@ def _all(character, level):
 def test_walk_short_episode_at_full_strength():
     r = run_episode(EpisodeConfig(motion="walk", seed=2, duration_s=1.5))
     assert r.survived and r.success, r.fall_reason
-    assert r.survived_frames == r.clip_frames == 45
-    assert r.traces is not None and r.traces.activations.shape[1] == 172
-    assert 0.0 < float(r.traces.activations.mean()) < 0.6
-    assert r.torque_shortfall < 0.5
+    assert r.survived_frames == r.clip_frames == 45  # 1.5 s at 30 Hz
+    assert r.traces is not None and r.traces.activations.shape == (45, 172)
+    # measured on this seed: mean activation 0.068, torque shortfall 0.065 (seeds 0-3: 0.041-0.094;
+    # README: about 5% over 20 s walks); bounds leave ~25% room
+    assert 0.04 < float(r.traces.activations.mean()) < 0.10
+    assert r.torque_shortfall < 0.08
     assert set(r.group_activation["gluteus_medius"]) == {"mean", "peak"}
 
 
-def test_every_muscle_at_zero_falls_within_1_5_s(character):
+def test_every_muscle_at_zero_falls_like_a_dropped_body(character):
+    """No muscle force at all: the pelvis drops from walking height to the fall height (0.55 m) as
+    fast as a dropped body: free fall from the standing 0.89 m takes sqrt(2 x 0.34 / 9.81) = 0.263 s,
+    seen at the next 30 Hz check, 8/30 = 0.267 s (measured). A muscle that held anything, or a root
+    force, would delay it."""
     r = run_episode(EpisodeConfig(motion="walk", seed=0, duration_s=3.0, strength=_all(character, 0.0)))
-    assert not r.survived and r.fall_time_s <= 1.5, (r.fall_reason, r.fall_time_s)
-    assert r.effort >= 0 and r.survived_frames <= 45
+    assert not r.survived and r.fall_reason == "pelvis_low", r.fall_reason
+    assert 0.26 <= r.fall_time_s <= 0.30, r.fall_time_s
+    assert r.survived_frames == 8 and r.effort == 0.0  # zero capacity: the coordinator activates nothing
 
 
 def test_same_seed_same_numbers():
@@ -52,19 +59,47 @@ def test_leg_muscles_at_20_percent_cannot_walk(character):
     assert not r.success
 
 
-@pytest.mark.slow
-def test_gluteus_medius_at_60_percent_compensation(character):
-    """Weak gluteus medius: its own activation and at least one other hip abductor's rise."""
-    base = run_episode(EpisodeConfig(motion="walk", seed=2, duration_s=6.0))
-    weak = run_episode(EpisodeConfig(motion="walk", seed=2, duration_s=6.0,
-                                     strength={m: 0.6 for m in character.resolve("gluteus_medius")}))
-    n = min(len(base.traces.time_s), len(weak.traces.time_s))
-    names = base.traces.muscle_names
-    gm = [names.index(m) for m in character.resolve("gluteus_medius")]
-    assert weak.traces.activations[:n, gm].mean() > base.traces.activations[:n, gm].mean()
-    others = [names.index(m) for m in character.resolve("hip_abductors") if names.index(m) not in gm]
-    rise = weak.traces.activations[:n, others].mean(0) - base.traces.activations[:n, others].mean(0)
-    assert rise.max() > 0.0
+def test_weak_gluteus_medius_is_compensated_at_identical_states(character, monkeypatch):
+    """Compensation, judged at identical states: the coordinator's inputs (desired torques, moment
+    arms, capacities, passive forces) are recorded along 1 s full-strength walks of three seeds, and
+    at every 8th of them the coordinator is asked again with gluteus medius at 60% (its capacity and
+    passive force scaled). Per seed, the weakened muscle's mean activation must rise by > 0.025 and
+    the other hip abductors' (gluteus minimus, TFL) by > 0.04, in most states. Measured rises: own
+    0.046-0.051, synergists 0.074-0.080, in 80-90% / 87-97% of the states. (Comparing two episodes
+    instead compares two different trajectories: noise.)"""
+    from deficit.control.coordinator import StaticOptimization
+
+    names = character.muscle_names
+    gm = [names.index(m) for m in character.resolve("gluteus_medius", "both")]
+    syn = [names.index(m) for m in character.resolve("hip_abductors", "both") if names.index(m) not in gm]
+    assert len(gm) == 6 and len(syn) == 6
+    weak = np.ones(len(names))
+    weak[gm] = 0.6
+    solve = StaticOptimization.solve
+    recorded = []
+
+    def record(self, tau, G, cap, pas, lower=None, upper=None):
+        recorded.append((self, tau.copy(), G.copy(), cap.copy(), pas.copy()))
+        return solve(self, tau, G, cap, pas, lower, upper)
+
+    monkeypatch.setattr(StaticOptimization, "solve", record)
+    for seed in (0, 1, 2):
+        recorded.clear()
+        r = run_episode(EpisodeConfig(motion="walk", seed=seed, duration_s=1.0), traces=False)
+        assert r.success and len(recorded) == 241  # one solve per step (+1 to start from)
+        co = recorded[0][0]
+        own, other = [], []
+        for _, tau, G, cap, pas in recorded[1::8]:
+            so = StaticOptimization(co.ndof, co.M, effort_weight=co.eps, tol=co.tol, max_iter=co.max_iter,
+                                    dof_weights=co.w)
+            a_full = solve(so, tau, G, cap, pas).activation
+            so.reset()
+            a_weak = solve(so, tau, G, cap * weak, pas * weak).activation
+            own.append(a_weak[gm].mean() - a_full[gm].mean())
+            other.append(a_weak[syn].mean() - a_full[syn].mean())
+        own, other = np.array(own), np.array(other)
+        assert own.mean() > 0.025 and other.mean() > 0.04, (seed, own.mean(), other.mean())
+        assert (own > 0).mean() >= 0.7 and (other > 0).mean() >= 0.7, (seed, (own > 0).mean(), (other > 0).mean())
 
 
 def test_survived_frames_equal_clip_frames_for_any_duration():
@@ -78,11 +113,12 @@ def test_jumping_jack_without_flight_is_not_success(character, monkeypatch):
     import deficit.sim as S
 
     r = run_episode(EpisodeConfig(motion="jumping_jack", seed=0, duration_s=2.0), traces=False)
-    assert r.success and r.flights >= r.reference_flights > 0  # the first hops leave the ground
+    # the clip's first hop (flight 1.33-1.48 s) is the only one within 2 s; it leaves the ground
+    assert r.success and r.flights == r.reference_flights == 1
     # require 0.2 s flights (the clip's are 0.10-0.16 s): the same hops now do not count
     monkeypatch.setattr(S, "MIN_FLIGHT_S", 0.2)
     monkeypatch.setattr(S, "reference_flights", lambda ref, m=0.05, until_s=None: 2)
     r = run_episode(EpisodeConfig(motion="jumping_jack", seed=0, duration_s=2.0), traces=False)
-    assert r.reference_flights > 0
-    assert r.fall_reason in ("no_flight", "tracking_lost") or not r.survived
+    assert r.reference_flights == 2 and r.flights == 0
+    assert r.survived and r.fall_reason == "no_flight"  # nobody fell: the motion was not performed
     assert not r.success and not r.achieved
