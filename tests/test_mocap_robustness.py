@@ -408,3 +408,39 @@ def test_max_duration_on_builtin_clips():
         assert np.array_equal(v, bal.joint_q[k][:n])
     sec = int(bal.fps) + 1
     assert np.array_equal(b1.root_pos, bal.root_pos[:n]) and np.array_equal(b1.contacts[:sec], bal.contacts[:sec])
+
+
+# ----------------------------------------------------------------------------------------------
+# MASS clips (the Lee 2019 model's own skeleton): windows and standing still
+
+MASS_REF = Path(os.environ.get("DEFICIT_MASS_REF", REPO.parent / "shared" / "reference" / "mass"))
+needs_mass = pytest.mark.skipif(not (MASS_REF / "human.xml").is_file(), reason=f"MASS reference not at {MASS_REF}")
+
+
+@needs_mass
+def test_mass_clip_windows_and_standing_still(tmp_path):
+    from deficit.model import load_character
+    from deficit.motion.mass_clips import load_mass_motion
+    from deficit.motion.retarget import WINDOW_PAD_S
+
+    model = load_character(f"mass:{MASS_REF}").source
+    full = load_mass_motion(model, "kick")
+    part = load_mass_motion(model, "kick", max_duration_s=0.5)
+    fps = 1.0 / read_bvh(MASS_REF / "motion" / "kick.bvh").frame_time_s
+    n = int(np.ceil((0.5 + WINDOW_PAD_S) * fps)) + 1
+    assert part.num_frames == n < full.num_frames and part.clip_duration_s == pytest.approx(full.duration_s)
+    assert full.clip_duration_s is None
+    for k in ("right_hip", "left_knee", "spine", "neck"):  # not the ankles: stance feet are flattened per window
+        if k in full.joint_q:
+            assert np.array_equal(part.joint_q[k], full.joint_q[k][:n]), k
+    walk = load_mass_motion(model, "walk", max_duration_s=0.5)  # a cycle: always whole
+    assert walk.clip_duration_s is None and walk.num_frames == load_mass_motion(model, "walk").num_frames
+    # a MASS clip standing still (the walk's first pose held 2 s): loads as a clip and retargets
+    b = read_bvh(MASS_REF / "motion" / "walk.bvh")
+    b.motion = np.repeat(b.motion[:1], 240, axis=0)
+    p = tmp_path / "stand.bvh"
+    write_bvh(p, b)
+    st = load_mass_motion(model, str(p))
+    assert not st.loop and st.num_frames == 240 and st.contacts[0].any() and (st.contacts == st.contacts[0]).all()
+    info = _info(p)
+    assert info["preset"] == "motionbuilder" and info["source_gait"]["cadence_spm"] is None

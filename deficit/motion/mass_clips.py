@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .bvh import BVHError, read_bvh
+from .retarget import WINDOW_PAD_S
 from .trajectory import ReferenceTrajectory, close_loop, repeat_cycles
 
 LOOP_TOL_RAD = 0.35  # first and last pose closer than this (worst joint): a cycle (MASS walk: 0.28, right ankle)
@@ -111,18 +112,33 @@ def _flatten_stance_feet(traj: ReferenceTrajectory, kin, rig) -> None:
 _CACHE: dict = {}
 
 
-def load_mass_motion(model, name_or_path, fps: float | None = None, cover_s: float = DEFAULT_COVER_S) -> ReferenceTrajectory:
+def load_mass_motion(model, name_or_path, fps: float | None = None, cover_s: float = DEFAULT_COVER_S,
+                     max_duration_s: float | None = None) -> ReferenceTrajectory:
     """The clip as a ReferenceTrajectory on the model's joints (cached per file, model and options;
-    controllers do not modify it)."""
+    controllers do not modify it).
+
+    max_duration_s: a non-cyclic clip longer than max_duration_s + 1 s is converted only up to there
+    (`clip_duration_s` keeps the whole clip's duration; the ground height and contacts are then
+    found within those frames). Cyclic clips are always whole. None = the whole clip."""
     path = resolve_mass_motion(model, name_or_path)
-    key = (str(path.resolve()), path.stat().st_mtime_ns, model.sha256, fps, cover_s)
+    if max_duration_s is not None and not float(max_duration_s) > 0:
+        raise ValueError(f"max_duration_s must be a positive number of seconds, got {max_duration_s!r}")
+    key = (str(path.resolve()), path.stat().st_mtime_ns, model.sha256, fps, cover_s, max_duration_s)
     if key not in _CACHE:
         _CACHE.clear()  # one clip at a time is what an episode needs
-        _CACHE[key] = _load_mass_motion(model, path, fps, cover_s)
+        _CACHE[key] = _load_mass_motion(model, path, fps, cover_s, max_duration_s)
     return _CACHE[key]
 
 
-def _load_mass_motion(model, path: Path, fps, cover_s) -> ReferenceTrajectory:
+def _pose(model, bvh, f: int):
+    """model.pose_from_bvh(bvh, f) on frames (0, f) only: the same numbers (the pose of frame f with
+    frame 0's height removed) without converting every frame of the clip for each frame."""
+    sub = bvh.frames(0, 0)
+    sub.motion = bvh.motion[[0, f]]
+    return model.pose_from_bvh(sub, 1)
+
+
+def _load_mass_motion(model, path: Path, fps, cover_s, max_duration_s=None) -> ReferenceTrajectory:
     from deficit.control.kinematics import Kinematics
     from deficit.control.rig import mass_rig
 
@@ -130,9 +146,15 @@ def _load_mass_motion(model, path: Path, fps, cover_s) -> ReferenceTrajectory:
 
     bvh = read_bvh(path)
     if bvh.num_frames < 2:
-        raise BVHError(str(path), None, f"the clip has {bvh.num_frames} frame(s); expected 2 or more")
+        raise BVHError(str(path), bvh.lines.get("Frames"), f"the clip has {bvh.num_frames} frame(s); expected 2 or more")
+    frames = range(bvh.num_frames)
+    clip_duration_s = None
     try:
-        poses = [model.pose_from_bvh(bvh, f) for f in range(bvh.num_frames)]
+        if max_duration_s is not None:
+            keep = max(2, int(np.ceil((float(max_duration_s) + WINDOW_PAD_S) * bvh.fps)) + 1)
+            if keep < bvh.num_frames and not _cyclic(*(_pose(model, bvh, f) for f in (0, bvh.num_frames - 1))):
+                frames, clip_duration_s = range(keep), bvh.duration_s
+        poses = [_pose(model, bvh, f) for f in frames]
     except ValueError as e:
         raise MassMotionError(f"{path}: {e}") from None
     joints = model.spec.actuated_joints
@@ -165,11 +187,7 @@ def _load_mass_motion(model, path: Path, fps, cover_s) -> ReferenceTrajectory:
 
     # a cycle: the last pose repeats the first (within LOOP_TOL_RAD) and the root travels; the
     # mismatch is spread over the cycle before the feet are flattened
-    worst = 0.0
-    for v in traj.joint_q.values():
-        worst = max(worst, 2 * np.arccos(min(1.0, abs(float(v[0] @ v[-1])))) if v.ndim == 2 else abs(float(v[0] - v[-1])))
-    travel = float(np.linalg.norm((traj.root_pos[-1] - traj.root_pos[0])[[0, 2]]))
-    cyclic = worst < LOOP_TOL_RAD and travel > 0.1
+    cyclic = clip_duration_s is None and _cyclic(poses[0], poses[-1])
     if cyclic:
         traj = close_loop(traj)
     ground_and_contacts(traj)
@@ -184,4 +202,15 @@ def _load_mass_motion(model, path: Path, fps, cover_s) -> ReferenceTrajectory:
     if fps is not None and abs(float(fps) - traj.fps) > 1e-9:
         traj = traj.resample(float(fps))
     traj.lowpass_hz = LOWPASS_HZ  # controllers differentiate the mocap after this low-pass filter
+    traj.clip_duration_s = clip_duration_s
     return traj
+
+
+def _cyclic(first, last) -> bool:
+    """The last pose repeats the first (worst joint within LOOP_TOL_RAD) and the root travels > 0.1 m."""
+    worst = 0.0
+    for a, b in zip(first[2], last[2]):
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        worst = max(worst, 2 * np.arccos(min(1.0, abs(float(a @ b)))) if a.ndim == 1 else abs(float(a - b)))
+    travel = float(np.linalg.norm((np.asarray(last[0]) - np.asarray(first[0]))[[0, 2]]))
+    return worst < LOOP_TOL_RAD and travel > 0.1
