@@ -80,11 +80,12 @@ def parse_levels(text: str) -> list[float]:
 
 
 def _seeds(v: Any) -> list[int]:
-    if isinstance(v, bool):
-        raise ValueError("seeds must be a count or a list of integers")
+    expected = "expected a count (an integer >= 1) or a list of seeds (integers >= 0)"
+    if isinstance(v, bool) or not isinstance(v, (int, list, tuple)):
+        raise ValueError(f"{v!r}: {expected}")
     if isinstance(v, int):
         if v < 1:
-            raise ValueError(f"seeds: {v} must be >= 1")
+            raise ValueError(f"{v} must be >= 1 (a count of seeds), or give a list of seeds")
         return list(range(v))
     seeds: list[int] = []
     for s in v:
@@ -111,16 +112,72 @@ def _sides(v: Any) -> list[str]:
     return out
 
 
+# Episode options (`options:` in a file; EpisodeConfig.options): name -> (what is expected, check).
+# Only these reach the simulation (deficit.sim.run_episode, deficit.control.policy.load_policy);
+# anything else is refused with the closest valid names, instead of silently running the default.
+def _sim_hz_range() -> tuple[float, float]:
+    try:
+        from .model.humanoid import SIM_HZ_RANGE
+
+        return tuple(SIM_HZ_RANGE)
+    except Exception:  # noqa: BLE001
+        return (60.0, 10000.0)
+
+
+def _is_number(v: Any) -> bool:
+    import math
+
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+EPISODE_OPTIONS: dict[str, tuple[str, Any]] = {
+    "sim_hz": ("a physics rate in Hz between {lo:g} and {hi:g} (null: the character's)",
+               lambda v: v is None or (_is_number(v) and _sim_hz_range()[0] <= v <= _sim_hz_range()[1])),
+    "coordinator": ("static_optimization or network (null: the policy's)",
+                    lambda v: v is None or v in ("static_optimization", "network")),
+    "layer": ("deepmimic_walk, tracking or whole_body (null: the motion's)",
+              lambda v: v is None or v in ("deepmimic_walk", "tracking", "whole_body")),
+    "activation_dynamics": ("none or first_order", lambda v: v in ("none", "first_order")),
+    "fatigue": ("true or false", lambda v: isinstance(v, bool)),
+    "f0_scale": ("a finite number > 0", lambda v: _is_number(v) and v > 0),
+    "coordinator_every": ("an integer >= 1", lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1),
+}
+
+
+def option_problem(options: Any) -> str | None:
+    """Why `options` cannot be an episode's options (None: they can)."""
+    if not isinstance(options, dict):
+        return f"expected a mapping of option names to values, got {type(options).__name__}"
+    for k, v in options.items():
+        if k not in EPISODE_OPTIONS:
+            close = difflib.get_close_matches(str(k), list(EPISODE_OPTIONS), n=3, cutoff=0.5)
+            hint = f"closest: {', '.join(close)}" if close else f"valid: {', '.join(EPISODE_OPTIONS)}"
+            return f"{k}: unknown option; {hint}"
+        what, ok = EPISODE_OPTIONS[k]
+        if not ok(v):
+            lo, hi = _sim_hz_range()
+            return f"{k}: {v!r}: expected {what.format(lo=lo, hi=hi)}"
+    return None
+
+
+def check_options(options: Any, where: str = "options") -> dict:
+    """`options` if valid, else ExperimentError('WHERE.KEY: VALUE: expected ...')."""
+    why = option_problem(options)
+    if why is not None:
+        raise ExperimentError(f"{where}: {why}")
+    return options
+
+
 class Thresholds(BaseModel):
     """Outcome thresholds (see deficit.results.EpisodeConfig)."""
 
     model_config = ConfigDict(extra="forbid")
 
-    fall_height_m: float | None = Field(None, gt=0)
+    fall_height_m: float | None = Field(None, gt=0, allow_inf_nan=False)
     success_frames: int | None = Field(None, ge=1)
-    ee_tolerance_m: float = Field(0.3, gt=0)
-    pelvis_tolerance_m: float = Field(0.5, gt=0)
-    hold_s: float = Field(1.0, ge=0)
+    ee_tolerance_m: float = Field(0.3, gt=0, allow_inf_nan=False)
+    pelvis_tolerance_m: float = Field(0.5, gt=0, allow_inf_nan=False)
+    hold_s: float = Field(1.0, ge=0, allow_inf_nan=False)
     keep_passive_force: bool = False
 
 
@@ -137,7 +194,7 @@ class MotionSpec(BaseModel):
     side: list[str] | None = None
     levels: list[float] | None = None
     seeds: list[int] | None = None
-    duration_s: float | None = Field(None, gt=0)
+    duration_s: float | None = Field(None, gt=0, allow_inf_nan=False)
 
     @field_validator("levels", mode="before")
     @classmethod
@@ -170,7 +227,7 @@ class Experiment(BaseModel):
     side: list[str] = Field(default_factory=lambda: ["both"])
     levels: list[float] = Field(default_factory=lambda: list(DEFAULT_LEVELS))
     seeds: list[int] = Field(default_factory=lambda: [0])
-    duration_s: float | None = Field(None, gt=0)
+    duration_s: float | None = Field(None, gt=0, allow_inf_nan=False)
     thresholds: Thresholds = Field(default_factory=Thresholds)
     options: dict[str, Any] = Field(default_factory=dict)
 
@@ -198,6 +255,14 @@ class Experiment(BaseModel):
     def _v_side(cls, v):
         return _sides(v)
 
+    @field_validator("options", mode="after")
+    @classmethod
+    def _v_options(cls, v):
+        why = option_problem(v)
+        if why is not None:
+            raise ValueError(why)
+        return v
+
     @field_validator("groups", "muscles", mode="before")
     @classmethod
     def _v_names(cls, v):
@@ -220,10 +285,22 @@ class Experiment(BaseModel):
         return getattr(self, name) if v is None else v
 
 
-def _format_validation_error(err: ValidationError, source: str) -> str:
+# the `deficit sweep` flag that sets each experiment field (errors about flag values name the flag)
+FIELD_FLAGS = {"motions": "--motion", "groups": "--group", "muscles": "--muscle", "together": "--together",
+               "side": "--side", "levels": "--levels", "seeds": "--seeds", "policy": "--policy",
+               "model": "--model", "duration_s": "--duration"}
+
+
+def _format_validation_error(err: ValidationError, source: str, flags: bool = False) -> str:
     lines = []
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        if flags and e["loc"] and e["loc"][0] in FIELD_FLAGS:
+            # `--levels: 2 is outside [0, 1]`, not `command line: levels: ...`
+            msg = e["msg"][len("Value error, "):] if e["msg"].startswith("Value error, ") else e["msg"]
+            field_ = e["loc"][-1] if e["loc"][0] == "motions" else e["loc"][0]
+            lines.append(f"{FIELD_FLAGS.get(str(field_), FIELD_FLAGS[e['loc'][0]])}: {msg}")
+            continue
         msg = e["msg"]
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, ") :]
@@ -254,7 +331,17 @@ def load_experiment(path: str | os.PathLike) -> Experiment:
     if not path.is_file():
         raise ExperimentError(f"{path}: experiment file not found")
     try:
-        data = yaml.safe_load(path.read_text())
+        raw = path.read_bytes()
+    except OSError as err:
+        raise ExperimentError(f"{path}: cannot read the experiment file ({err.strerror or err})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = raw[: err.start].count(b"\n") + 1
+        raise ExperimentError(f"{path}: line {line}: not UTF-8 text (byte 0x{raw[err.start]:02x} at offset "
+                              f"{err.start}); save the file as UTF-8") from None
+    try:
+        data = yaml.safe_load(text)
     except yaml.YAMLError as err:
         raise ExperimentError(f"{path}: not valid YAML: {err}") from None
     exp = experiment_from_dict(data, str(path))
@@ -324,8 +411,8 @@ def apply_overrides(
     try:
         out = Experiment.model_validate(data)
     except ValidationError as err:
-        raise ExperimentError(_format_validation_error(err, "options")) from None
-    return resolve_paths(out, base_dir=Path(base_dir) if base_dir else Path.cwd(), source="options")
+        raise ExperimentError(_format_validation_error(err, "command line", flags=True)) from None
+    return resolve_paths(out, base_dir=Path(base_dir) if base_dir else Path.cwd(), source="command line")
 
 
 def _looks_like_path(ref: str) -> bool:

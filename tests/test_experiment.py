@@ -46,6 +46,25 @@ def test_example_yaml_is_valid_and_expands():
         ({"levels": [1.0]}, "motions: Field required"),
         ({"motions": ["walk", "walk"]}, "motion 'walk' is listed twice"),
         ({"motions": ["walk"], "thresholds": {"success_frames": 0}}, "thresholds.success_frames: Input should be greater than or equal to 1"),
+        # seeds: a count >= 1 or a list of integers >= 0, never a string read letter by letter
+        ({"motions": ["walk"], "seeds": "three"}, "seeds: 'three': expected a count (an integer >= 1) or a list of seeds (integers >= 0)"),
+        ({"motions": ["walk"], "seeds": 2.5}, "seeds: 2.5: expected a count"),
+        ({"motions": ["walk"], "seeds": [0, -5]}, "seeds: seed -5 is not a non-negative integer"),
+        ({"motions": [{"motion": "walk", "seeds": "abc"}]}, "motions.0.seeds: 'abc': expected a count"),
+        ({"motions": ["walk"], "duration_s": float("inf")}, "duration_s: Input should be a finite number"),
+        ({"motions": ["walk"], "thresholds": {"ee_tolerance_m": float("nan")}}, "thresholds.ee_tolerance_m: Input should be a finite number"),
+        # options: only the ones the simulation reads, with values it can use
+        ({"motions": ["walk"], "options": {"coordinatr": "network"}}, "options: coordinatr: unknown option; closest: coordinator"),
+        ({"motions": ["walk"], "options": {"zzz": 1}}, "options: zzz: unknown option; valid: sim_hz, coordinator, layer"),
+        ({"motions": ["walk"], "options": {"sim_hz": "fast"}}, "options: sim_hz: 'fast': expected a physics rate in Hz between 60 and 10000"),
+        ({"motions": ["walk"], "options": {"sim_hz": 1e9}}, "options: sim_hz: 1000000000.0: expected a physics rate"),
+        ({"motions": ["walk"], "options": {"sim_hz": True}}, "options: sim_hz: True: expected a physics rate"),
+        ({"motions": ["walk"], "options": {"f0_scale": -1}}, "options: f0_scale: -1: expected a finite number > 0"),
+        ({"motions": ["walk"], "options": {"activation_dynamics": "second_order"}}, "options: activation_dynamics: 'second_order': expected none or first_order"),
+        ({"motions": ["walk"], "options": {"coordinator_every": 1.5}}, "options: coordinator_every: 1.5: expected an integer >= 1"),
+        ({"motions": ["walk"], "options": {"fatigue": "yes"}}, "options: fatigue: 'yes': expected true or false"),
+        ({"motions": ["walk"], "options": {"coordinator": "netwrok"}}, "options: coordinator: 'netwrok': expected static_optimization or network"),
+        ({"motions": ["walk"], "options": {"layer": "whole-body"}}, "options: layer: 'whole-body': expected deepmimic_walk, tracking or whole_body"),
     ],
 )
 def test_errors_name_the_field(data, message):
@@ -73,6 +92,13 @@ def test_yaml_problems_are_clear(tmp_path):
         load_experiment(bad)
     bad.write_text("motions: [walk]\npolicy: nothere.pt\n")
     with pytest.raises(ExperimentError, match="policy: policy file 'nothere.pt' not found"):
+        load_experiment(bad)
+    bad.write_bytes("name: Stärke\nmotions: [walk]\n".encode("latin-1"))  # not UTF-8: the file and line are named
+    with pytest.raises(ExperimentError) as e:
+        load_experiment(bad)
+    assert str(e.value).startswith(f"{bad}: line 1: not UTF-8 text (byte 0xe4 at offset 8)"), str(e.value)
+    bad.write_bytes(b"motions: [walk]\ngroups: [x]\n\xff\xfe\n")
+    with pytest.raises(ExperimentError, match=r"bad.yaml: line 3: not UTF-8"):
         load_experiment(bad)
 
 
@@ -105,8 +131,34 @@ def test_flags_override_the_file():
     assert apply_overrides(exp, model="humanoid").model == "humanoid"
     with pytest.raises(ExperimentError, match="no motion"):
         apply_overrides(None, groups=["x"])
-    with pytest.raises(ExperimentError, match="options: levels: 2 is outside"):
+    with pytest.raises(ExperimentError, match="--levels: 2 is outside"):
         apply_overrides(None, motions=["walk"], levels=[2])
+    # errors in flag values name the flag
+    for kw, message in [({"seeds": -5}, "--seeds: -5 must be >= 1"), ({"seeds": [0, -5]}, "--seeds: seed -5"),
+                        ({"duration_s": -1.0}, "--duration: Input should be greater than 0"),
+                        ({"duration_s": float("nan")}, "--duration: Input should be a finite number"),
+                        ({"side": ["middle"]}, "--side: 'middle' is not one of left, right, both")]:
+        with pytest.raises(ExperimentError) as e:
+            apply_overrides(None, motions=["walk"], **kw)
+        assert str(e.value).startswith(message), (kw, str(e.value))
+
+
+def test_options_are_the_ones_the_simulation_reads():
+    """EPISODE_OPTIONS lists exactly the option names deficit.sim and the policy loader read, and
+    accepts a valid value of each (an option added there must be added here, or it is refused)."""
+    import re
+
+    from deficit.experiment import EPISODE_OPTIONS, check_options
+
+    src = (ROOT / "deficit" / "sim.py").read_text() + (ROOT / "deficit" / "control" / "policy.py").read_text()
+    read = set(re.findall(r"options\.get\(\"(\w+)\"", src))
+    assert read and read == set(EPISODE_OPTIONS), read ^ set(EPISODE_OPTIONS)
+    good = {"sim_hz": 600, "coordinator": "network", "layer": "whole_body", "activation_dynamics": "first_order",
+            "fatigue": True, "f0_scale": 1.5, "coordinator_every": 2}
+    assert set(good) == set(EPISODE_OPTIONS)
+    assert check_options(good) == good
+    exp = experiment_from_dict({"motions": ["walk"], "options": good})
+    assert exp.options == good
 
 
 def test_levels_normalized():
