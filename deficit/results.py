@@ -12,6 +12,9 @@ Result schema — Version History
     1  first version: the columns in `EPISODE_COLUMNS` plus `act_mean__<group>` and
        `act_peak__<group>` for every muscle group of the character; traces with `time_s`,
        `phase` and one float32 activation column per muscle.
+       Later additions within version 1 (older files lack them and stay readable):
+       `trace_sha256` (sha256 of the episode's trace file; '' when it has none), and
+       `EpisodeConfig.identity` (content hashes that replace path strings in the episode id).
 """
 from __future__ import annotations
 
@@ -64,10 +67,11 @@ EPISODE_COLUMNS: tuple[str, ...] = (
     "torque_shortfall",
     "wall_time_s",
     "sim_time_s",
+    "trace_sha256",
 )
 INT_COLUMNS = ("seed", "survived_frames", "clip_frames")
 BOOL_COLUMNS = ("survived", "achieved", "success")
-STR_COLUMNS = ("episode_id", "motion", "target", "muscles", "side", "fall_reason")
+STR_COLUMNS = ("episode_id", "motion", "target", "muscles", "side", "fall_reason", "trace_sha256")
 ACT_MEAN_PREFIX = "act_mean__"
 ACT_PEAK_PREFIX = "act_peak__"
 MUSCLE_SEPARATOR = ";"  # in the `muscles` column
@@ -76,6 +80,60 @@ TOGETHER_SEPARATOR = "+"  # in the `target` label of muscles weakened together
 # Fall reasons the sweep itself assigns (the simulation assigns the others).
 REASON_DIVERGED = "diverged"
 REASON_ERROR_PREFIX = "error:"
+
+
+def is_error_reason(reason: Any) -> bool:
+    """True for 'error:*' fall reasons: the episode did not run to an outcome (it raised, its
+    worker died, it timed out). Such an episode is not a failure of the motion: it is left out of
+    tolerance tables (its row is incomplete) and rerun when the sweep resumes. 'diverged' is an
+    outcome (the simulation blew up) and stays a failure."""
+    return isinstance(reason, str) and reason.startswith(REASON_ERROR_PREFIX)
+
+
+# --------------------------------------------------------------------------------------------
+# The tolerance rule (one implementation: the sweep's tolerance.csv, the report and the thesis
+# comparison all call it)
+
+SUCCESS_RULES = ("majority", "all", "any")
+
+
+def level_verdict(n_success: int, n_done: int, n_planned: int, rule: str = "all") -> bool | None:
+    """True/False once a level's outcome is decided under `rule` ("all" seeds succeed, the
+    default and the sweep's; "majority"; "any"), None while unfinished seeds could still change
+    it. n_done counts episodes with an outcome (errored episodes are not done)."""
+    n_planned = max(n_planned, n_done)
+    best, worst = n_success + (n_planned - n_done), n_success  # remaining seeds all pass / fail
+    if rule == "all":
+        ok = lambda k: k == n_planned  # noqa: E731
+    elif rule == "majority":
+        ok = lambda k: 2 * k > n_planned  # noqa: E731
+    elif rule == "any":
+        ok = lambda k: k > 0  # noqa: E731
+    else:
+        raise ValueError(f"unknown success rule {rule!r}; use one of {SUCCESS_RULES}")
+    if ok(worst):
+        return True
+    if not ok(best):
+        return False
+    return None
+
+
+def tolerance_walk(per_level: Iterable[tuple[float, int, int, int]], rule: str = "all") -> tuple[float, float]:
+    """(tolerated level, first failing level) from (level, n_success, n_done, n_planned) per level.
+
+    Going down from the strongest level: a decided success extends the tolerated run, a decided
+    failure is the first failing level and ends the walk, an undecided level (seeds still to run,
+    or errored) ends it with both levels provisional. NaN where there is none."""
+    tolerated = failing = math.nan
+    for level, n_success, n_done, n_planned in sorted(per_level, key=lambda t: -t[0]):
+        verdict = level_verdict(n_success, n_done, n_planned, rule) if n_done or n_planned else None
+        if verdict is True:
+            tolerated = level
+            continue
+        if verdict is False:
+            failing = level
+        break
+    return tolerated, failing
 
 
 # --------------------------------------------------------------------------------------------
@@ -107,6 +165,12 @@ class EpisodeConfig:
                        the passive force, as OpenSim and MASS do)
     options            further settings passed to the simulation (str -> JSON value); part of
                        the episode id
+    identity           what identifies the files the episode reads, by content: field name ->
+                       'sha256:<hex>' for a clip path ("motion"), a policy file ("policy") or an
+                       imported model ("model"). In the episode id these replace the path
+                       strings, so moving the data keeps the ids and editing a file changes them.
+                       Empty (built-in names, no policy file): the id is the historical one. The
+                       sweep fills it (deficit.sweep.expand).
     """
 
     motion: str = "walk"
@@ -125,6 +189,7 @@ class EpisodeConfig:
     pelvis_tolerance_m: float = 0.5
     keep_passive_force: bool = False
     options: dict[str, Any] = field(default_factory=dict)
+    identity: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.side not in SIDES:
@@ -156,11 +221,21 @@ class EpisodeConfig:
             raise ValueError(f"EpisodeConfig: unknown fields {sorted(unknown)}")
         return cls(**{k: (dict(v) if isinstance(v, Mapping) else v) for k, v in d.items()})
 
-    def episode_id(self) -> str:
-        """Stable short hash (16 hex digits) of the resolved config.
+    def identity_dict(self) -> dict[str, Any]:
+        """What the episode id hashes: the resolved config with the `identity` content hashes in
+        place of the fields they identify (and without an empty `identity`, as before it existed)."""
+        d = self.to_dict()
+        ident = d.pop("identity", None) or {}
+        for k, v in ident.items():
+            d[k] = str(v)
+        return d
 
-        Key order of `strength`/`options` does not matter; every other field does."""
-        return stable_hash(self.to_dict())[:16]
+    def episode_id(self) -> str:
+        """Stable short hash (16 hex digits) of the resolved config (`identity_dict`).
+
+        Key order of `strength`/`options` does not matter; every other field does, except the
+        path strings that `identity` replaces by content hashes."""
+        return stable_hash(self.identity_dict())[:16]
 
 
 def canonical_json(obj: Any) -> str:
@@ -261,6 +336,7 @@ class EpisodeResult:
     torque_shortfall: float = math.nan
     wall_time_s: float = math.nan
     sim_time_s: float = 0.0
+    trace_sha256: str = ""  # sha256 of the stored trace file (set by the sweep when it writes it)
     group_activation: dict[str, dict[str, float]] = field(default_factory=dict)
     traces: EpisodeTraces | None = None
     cpu_time_s: float = math.nan  # CPU s of the episode's process (set by the sweep; not a column)
@@ -431,7 +507,8 @@ def atomic_write_csv(path: str | os.PathLike, df) -> None:
     atomic_write_text(path, df.to_csv(index=False, na_rep="NaN"))
 
 
-def atomic_write_parquet(path: str | os.PathLike, table_or_df) -> None:
+def atomic_write_parquet(path: str | os.PathLike, table_or_df) -> str:
+    """Write a parquet file atomically; returns the sha256 of the bytes written."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -440,7 +517,9 @@ def atomic_write_parquet(path: str | os.PathLike, table_or_df) -> None:
         table = pa.Table.from_pandas(table_or_df, preserve_index=False)
     buf = io.BytesIO()
     pq.write_table(table, buf)
-    atomic_write_bytes(path, buf.getvalue())
+    data = buf.getvalue()
+    atomic_write_bytes(path, data)
+    return hashlib.sha256(data).hexdigest()
 
 
 def remove_temp_files(directory: str | os.PathLike) -> int:
@@ -475,8 +554,18 @@ def traces_table(traces: EpisodeTraces, episode_id: str = ""):
     return pa.Table.from_arrays(arrays, names=names).replace_schema_metadata(meta)
 
 
-def write_traces(path: str | os.PathLike, traces: EpisodeTraces, episode_id: str = "") -> None:
-    atomic_write_parquet(path, traces_table(traces, episode_id))
+def write_traces(path: str | os.PathLike, traces: EpisodeTraces, episode_id: str = "") -> str:
+    """Write the trace file atomically; returns the sha256 of its bytes (stored with the row, so
+    that a trace deleted, truncated or replaced later is noticed)."""
+    return atomic_write_parquet(path, traces_table(traces, episode_id))
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def read_traces(path: str | os.PathLike) -> EpisodeTraces:

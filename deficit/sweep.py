@@ -11,10 +11,15 @@ Layout of a results directory:
     traces/<episode_id>.parquet
     episodes.parquet, episodes.csv, tolerance.csv   consolidated from parts/, atomically
 
-Resuming: an episode is done when its part file exists; a rerun of the same sweep runs only
-the missing ones. A directory whose manifest has another fingerprint is refused. The results
-are written by this process only (workers return results), so a killed worker or a killed
-sweep can never leave a half-written file that looks complete. No plotting here.
+Resuming: an episode is done when its part file (or its episodes.parquet row) exists, agrees
+with plan.json and its trace has the sha256 recorded with it; a rerun of the same sweep runs only
+the missing ones. Stored episodes that fail these checks are moved to rejected/ (never deleted)
+and run again; episodes that ended in `error:*` (they raised, their worker died, they timed out)
+have no outcome: they are run again too, and until then they count in no tolerance row (the row
+is incomplete, the sweep not complete). A directory whose manifest has another fingerprint is
+refused. The results are written by this process only (workers return results), so a killed
+worker or a killed sweep can never leave a half-written file that looks complete. No plotting
+here.
 """
 from __future__ import annotations
 
@@ -40,6 +45,9 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 from . import __version__
 from .experiment import Experiment
 from .results import (
+    ACT_MEAN_PREFIX,
+    ACT_PEAK_PREFIX,
+    MUSCLE_SEPARATOR,
     REASON_DIVERGED,
     REASON_ERROR_PREFIX,
     RESULT_SCHEMA_VERSION,
@@ -51,11 +59,14 @@ from .results import (
     atomic_write_parquet,
     failure_result,
     group_activation_from_traces,
+    is_error_reason,
     numeric_fields_finite,
     remove_temp_files,
     result_to_row,
     rows_to_frame,
+    sha256_file,
     stable_hash,
+    tolerance_walk,
     write_traces,
 )
 
@@ -66,6 +77,8 @@ PARTS_DIR = "parts"
 TRACES_DIR = "traces"
 LOCK = ".lock"
 ERRORS = "errors.json"  # episode_id -> traceback of episodes recorded as error:* / diverged
+ERRORS_HISTORY = "errors_history.json"  # earlier error:* outcomes of episodes run again since
+REJECTED_DIR = "rejected"  # stored episodes that failed the resume checks, set aside with a reason
 CONSOLIDATE_EVERY_S = 10.0  # s between consolidations while running (a report can read them)
 
 
@@ -166,6 +179,69 @@ def load_character(model: str):
     return _load(model)
 
 
+def _is_builtin_motion(motion: str, character) -> bool:
+    from .experiment import builtin_motions
+
+    return getattr(character, "source", None) is None and motion in builtin_motions()
+
+
+def _clip_file(motion: str, character) -> str:
+    """The file a motion (a path, or a clip name of an imported model) is read from."""
+    if os.path.isfile(motion):
+        return motion
+    if getattr(character, "source", None) is not None:
+        from .control.policy import motion_source
+
+        try:
+            return str(motion_source(motion, character)[1])
+        except Exception as e:  # noqa: BLE001 (a bad name: said once, before any episode)
+            raise SweepError(f"motion {motion!r}: {e}") from None
+    raise SweepError(f"motion {motion!r}: clip file {motion} not found (is it still there?)")
+
+
+def _file_identity(path: str, what: str) -> str:
+    try:
+        return "sha256:" + sha256_file(path)
+    except OSError as e:
+        raise SweepError(f"{what} {path}: cannot be read ({e.strerror or e})") from None
+
+
+def content_identity(motion: str, policy: str | None, model: str, character, _cache: dict | None = None) -> dict[str, str]:
+    """EpisodeConfig.identity: the content hashes that stand for path strings in episode ids.
+
+    A clip given as a path (and every clip of an imported model) is identified by its sha256, a
+    policy file by its sha256, an imported model (mass:PATH) by the sha256 of its skeleton, muscle
+    and metadata files. Built-in motion names without a policy file on the built-in character
+    get none, so their episode ids are the ones they always had."""
+    cache = {} if _cache is None else _cache
+
+    def h(path: str, what: str) -> str:
+        key = (what, os.path.abspath(path))
+        if key not in cache:
+            cache[key] = _file_identity(path, what)
+        return cache[key]
+
+    ident: dict[str, str] = {}
+    if not _is_builtin_motion(motion, character):
+        ident["motion"] = h(_clip_file(motion, character), "clip")
+    if policy:
+        ident["policy"] = h(policy, "policy file")
+    src = getattr(character, "source", None)
+    if src is not None:
+        key = ("model", str(model))
+        if key not in cache:
+            paths = [p for p in (getattr(src, "skeleton_path", None), getattr(src, "muscle_path", None),
+                                 getattr(src, "metadata_path", None)) if p is not None]
+            if not paths:
+                paths = list(getattr(character, "model_files", []) or [])
+            combined = hashlib.sha256()
+            for p in paths:
+                combined.update(h(str(p), "model file").encode())
+            cache[key] = "sha256:" + combined.hexdigest()
+        ident["model"] = cache[key]
+    return ident
+
+
 def expand(exp: Experiment, character=None) -> SweepPlan:
     """All episodes of `exp`, in a fixed order: motion, target, side, level (high to low), seed.
 
@@ -182,6 +258,7 @@ def expand(exp: Experiment, character=None) -> SweepPlan:
     th = exp.thresholds
     configs: list[EpisodeConfig] = []
     seeds_by_motion: dict[str, list[int]] = {}
+    hash_cache: dict = {}
     for spec in exp.motions:
         targets = _targets(exp, spec)
         sides = exp.motion_value(spec, "side")
@@ -190,6 +267,7 @@ def expand(exp: Experiment, character=None) -> SweepPlan:
         seeds_by_motion[spec.motion] = list(seeds)
         policy = exp.motion_value(spec, "policy")
         duration = exp.motion_value(spec, "duration_s")
+        identity = content_identity(spec.motion, policy, exp.model, character, hash_cache)
         for target in targets:
             for side in sides:
                 muscles: list[str] = []
@@ -217,6 +295,7 @@ def expand(exp: Experiment, character=None) -> SweepPlan:
                                 pelvis_tolerance_m=th.pelvis_tolerance_m,
                                 keep_passive_force=th.keep_passive_force,
                                 options=dict(exp.options),
+                                identity=dict(identity),
                             )
                         )
     ids = [c.episode_id() for c in configs]
@@ -634,8 +713,19 @@ def _default_policy_files(motion: str, pkg: Path, character=None) -> list[str]:
 
 
 def preflight(plan: SweepPlan, character=None) -> None:
-    """Fail before any episode when a clip or policy file the real simulation needs is missing
-    (otherwise every episode would be recorded as an error)."""
+    """Fail before any episode when something every episode needs is wrong: an unknown option or
+    a bad option value, a missing or unreadable clip or policy file, a policy that does not fit
+    the character or clip (otherwise every episode would be recorded as an error and the sweep
+    would end with a table of failures). Each distinct (motion, policy, options) is loaded once,
+    here in the parent process (episodes run in their own processes: nothing loaded here reaches
+    them)."""
+    from .experiment import ExperimentError, check_options
+
+    for opts in {canonical(c.options) for c in plan.configs}:
+        try:
+            check_options(json.loads(opts), "options")
+        except ExperimentError as e:
+            raise SweepError(str(e)) from None
     for motion in sorted({c.motion for c in plan.configs}):
         try:
             from .control.policy import motion_source
@@ -650,6 +740,30 @@ def preflight(plan: SweepPlan, character=None) -> None:
     for policy in sorted({c.policy for c in plan.configs if c.policy}):
         if not os.path.isfile(policy):
             raise SweepError(f"policy file {policy} not found")
+    if not plan.configs:
+        return
+    if character is None:
+        character = load_character(plan.configs[0].model)
+    from .control.policy import load_policy
+
+    seen = set()
+    for c in plan.configs:
+        key = (c.motion, c.policy, canonical(c.options))
+        if key in seen:
+            continue
+        seen.add(key)
+        try:
+            load_policy(c.policy, c.motion, character, dict(c.options))
+        except Exception as e:  # noqa: BLE001 (said once here rather than as every episode's error)
+            what = f"policy {c.policy}" if c.policy else "its default policy"
+            msg = str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e)
+            raise SweepError(f"motion {c.motion!r} with {what}: cannot be loaded: {msg or type(e).__name__}") from None
+
+
+def canonical(obj: Any) -> str:
+    from .results import canonical_json
+
+    return canonical_json(obj)
 
 
 def _read_json(path: Path) -> Any | None:
@@ -711,10 +825,196 @@ def finished_rows(out_dir: str | os.PathLike, ids: Iterable[str] | None = None) 
     return rows
 
 
+# --------------------------------------------------------------------------------------------
+# Checks of stored episodes (on resume): a row must be the planned episode, hold possible values,
+# and its trace must be the file that was written with it.
+
+_NONNEG_MEASURES = ("tracking_error_rad", "ee_deviation_m", "pelvis_deviation_m", "effort", "torque_shortfall",
+                    "wall_time_s", "fall_time_s")
+
+
+def _is_int(v) -> bool:
+    import numbers
+
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool) and type(v).__name__ != "bool_"
+
+
+def _is_bool(v) -> bool:
+    return isinstance(v, bool) or type(v).__name__ == "bool_"
+
+
+def _number(v) -> float | None:
+    """v as a float if it is a number (NaN included), else None."""
+    import numbers
+
+    if v is None:
+        return math.nan  # NaN measures may come back as None (parquet nulls)
+    if isinstance(v, bool) or type(v).__name__ == "bool_" or not isinstance(v, numbers.Real):
+        return None
+    return float(v)
+
+
+def row_problem(rec: Mapping[str, Any], cfg: EpisodeConfig, trace_path: Path | None,
+                traces_expected: bool = True) -> str | None:
+    """Why a stored row cannot be the planned episode `cfg` (None: it can).
+
+    Identity: episode_id, target, side, level, seed and the weakened muscles must be the plan's
+    (the motion too, unless the plan identifies its clip by content: then the data may have
+    moved). Values: integer frame counts with 0 <= survived_frames <= clip_frames, booleans,
+    non-negative finite-or-NaN measures, activations in [0, 1]; an error row cannot be a success.
+    Trace: when the row records `trace_sha256`, the trace file must exist with that sha256; rows
+    written before the hash was recorded need a readable trace unless they have no outcome."""
+    eid = cfg.episode_id()
+    if rec.get("episode_id") != eid:
+        return f"episode_id {rec.get('episode_id')!r} is not {eid}"
+    for k in ("target", "side"):
+        if str(rec.get(k)) != str(getattr(cfg, k)):
+            return f"{k} {rec.get(k)!r} is not the plan's {getattr(cfg, k)!r}"
+    if str(rec.get("motion")) != cfg.motion and "motion" not in cfg.identity:
+        return f"motion {rec.get('motion')!r} is not the plan's {cfg.motion!r}"
+    level = _number(rec.get("level"))
+    if level is None or level != float(cfg.level):
+        return f"level {rec.get('level')!r} is not the plan's {cfg.level!r}"
+    if not _is_int(rec.get("seed")) or int(rec["seed"]) != int(cfg.seed):
+        return f"seed {rec.get('seed')!r} is not the plan's {cfg.seed!r}"
+    if str(rec.get("muscles")) != MUSCLE_SEPARATOR.join(cfg.muscles):
+        return "weakened muscles are not the plan's"
+    sf, cf = rec.get("survived_frames"), rec.get("clip_frames")
+    if not (_is_int(sf) and _is_int(cf)) or not (0 <= int(cf) and 0 <= int(sf) <= max(int(cf), 0)):
+        return f"survived_frames {sf!r} / clip_frames {cf!r}: expected integers with 0 <= survived <= clip"
+    for k in ("survived", "achieved", "success"):
+        if not _is_bool(rec.get(k)):
+            return f"{k} {rec.get(k)!r} is not a boolean"
+    reason = rec.get("fall_reason")
+    if not isinstance(reason, str):
+        return f"fall_reason {reason!r} is not a string"
+    if (is_error_reason(reason) or reason == REASON_DIVERGED) and bool(rec.get("success")):
+        return f"success with fall_reason {reason!r}"
+    for k in _NONNEG_MEASURES + ("sim_time_s",):
+        v = _number(rec.get(k))
+        if v is None or v < 0 or math.isinf(v) or (k == "sim_time_s" and math.isnan(v)):
+            return f"{k} {rec.get(k)!r}: expected a number >= 0" + ("" if k == "sim_time_s" else " or NaN")
+    for k, v in rec.items():
+        if isinstance(k, str) and k.startswith((ACT_MEAN_PREFIX, ACT_PEAK_PREFIX)):
+            x = _number(v)
+            if x is None or not (math.isnan(x) or -1e-6 <= x <= 1.0 + 1e-6):
+                return f"{k} {v!r}: expected an activation in [0, 1] or NaN"
+    if trace_path is None:
+        return None
+    sha = rec.get("trace_sha256")
+    if isinstance(sha, str) and sha:
+        if not trace_path.is_file():
+            return f"its trace {trace_path.name} is missing"
+        try:
+            if sha256_file(trace_path) != sha:
+                return f"its trace {trace_path.name} is not the file written with it (sha256 differs)"
+        except OSError as e:
+            return f"its trace {trace_path.name} cannot be read ({e.strerror or e})"
+        return None
+    if "trace_sha256" in rec and sha == "":
+        return None  # written without a trace (traces off, or the episode ended before one)
+    # written before trace hashes were recorded: the trace must at least be a whole parquet file
+    if trace_path.is_file():
+        try:
+            import pyarrow.parquet as pq
+
+            pq.read_metadata(trace_path)
+        except Exception as e:  # noqa: BLE001
+            return f"its trace {trace_path.name} is unreadable ({type(e).__name__})"
+    elif traces_expected and not is_error_reason(reason) and reason != REASON_DIVERGED:
+        return f"its trace {trace_path.name} is missing"
+    return None
+
+
+def _set_aside(out: Path, eid: str, reason: str, rec: Mapping[str, Any] | None, part: Path | None) -> dict[str, Any]:
+    """Set a rejected episode aside in rejected/: its part file is moved there (a consolidated
+    row is written there as JSON), its trace, if any, is linked or copied there (the original
+    stays until the rerun replaces it), and the reason is appended to rejected/rejected.json.
+    Nothing is deleted."""
+    import shutil
+
+    rej = out / REJECTED_DIR
+    rej.mkdir(exist_ok=True)
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S%fZ")
+    files = []
+    dest = rej / f"{eid}.{stamp}.json"
+    if part is not None and part.is_file():
+        os.replace(part, dest)
+    else:
+        atomic_write_json(dest, dict(rec or {}))
+    files.append(dest.name)
+    trace = out / TRACES_DIR / f"{eid}.parquet"
+    if trace.is_file():
+        tdest = rej / f"{eid}.{stamp}.parquet"
+        try:
+            os.link(trace, tdest)
+        except OSError:
+            shutil.copy2(trace, tdest)
+        files.append(tdest.name)
+    entry = {"episode_id": eid, "reason": reason, "time": _now(),
+             "from": "parts" if part is not None else "episodes.parquet", "files": files}
+    index = _read_json(rej / "rejected.json")
+    index = index if isinstance(index, list) else []
+    index.append(entry)
+    atomic_write_json(rej / "rejected.json", index)
+    return entry
+
+
+def verified_rows(out: Path, configs: Sequence[EpisodeConfig], *, traces_expected: bool = True,
+                  set_aside: bool = False) -> tuple[dict[str, dict], list[tuple[str, str]]]:
+    """(episode_id -> stored row that passes `row_problem`, [(episode_id or file, reason)] of the
+    rest). A valid part wins over the consolidated row; an invalid part falls back to a valid
+    consolidated row. Part files of episodes not in the plan are rejected too. With `set_aside`
+    (the sweep, under its lock) the rejected files are moved to rejected/; without (a reader), they
+    are only left out. Rows of planned episodes get the plan's motion string (a clip identified by
+    content may have moved since)."""
+    by_id = {c.episode_id(): c for c in configs}
+    parts = completed_parts(out)
+    consolidated = _consolidated_rows(out)
+    good: dict[str, dict] = {}
+    rejected: list[tuple[str, str]] = []
+    parts_dir = out / PARTS_DIR
+    if parts_dir.is_dir():
+        for p in sorted(parts_dir.iterdir()):
+            if p.suffix != ".json" or p.name.startswith("."):
+                continue
+            if p.stem not in parts:
+                rec = _read_json(p)
+                inner = rec.get("episode_id") if isinstance(rec, dict) else None
+                why = (f"its episode_id {inner!r} is not its file name" if inner is not None and inner != p.stem
+                       else "the part file is not a readable episode row")
+            elif p.stem not in by_id:
+                why = "not an episode of this sweep's plan.json"
+            else:
+                continue
+            rejected.append((p.stem, why))
+            if set_aside:
+                _set_aside(out, p.stem, why, None, p)
+    pdir = out / PARTS_DIR
+    for eid, cfg in by_id.items():
+        trace = out / TRACES_DIR / f"{eid}.parquet"
+        for rec, part in ((parts.get(eid), pdir / f"{eid}.json"), (consolidated.get(eid), None)):
+            if rec is None:
+                continue
+            why = row_problem(rec, cfg, trace, traces_expected)
+            if why is None:
+                rec = dict(rec)
+                rec["motion"] = cfg.motion
+                if "trace_sha256" not in rec:  # stored before trace hashes: record the trace's now
+                    rec["trace_sha256"] = sha256_file(trace) if trace.is_file() else ""
+                good[eid] = rec
+                break
+            rejected.append((eid, why))
+            if set_aside:
+                _set_aside(out, eid, why, rec, part)
+    return good, rejected
+
+
 def _store(out: Path, result: EpisodeResult, err: str, groups: Sequence[str]) -> dict[str, Any]:
     eid = result.episode_id
+    result.trace_sha256 = ""
     if result.traces is not None:
-        write_traces(out / TRACES_DIR / f"{eid}.parquet", result.traces, eid)
+        result.trace_sha256 = write_traces(out / TRACES_DIR / f"{eid}.parquet", result.traces, eid)
     rec = result_to_row(result, groups)
     rec.update({"_schema": RESULT_SCHEMA_VERSION, "_error": err, "_finished": _now(),
                 "_cpu_time_s": float(result.cpu_time_s)})
@@ -741,8 +1041,8 @@ def consolidate(out_dir: str | os.PathLike, *, finalize: bool = False):
     out = Path(out_dir)
     plan = _load_plan(out)
     configs = [EpisodeConfig.from_dict(c) for c in plan["configs"]]
-    return _write_tables(out, configs, plan["groups"], finished_rows(out, [c.episode_id() for c in configs]),
-                         finalize=finalize)
+    rows, _ = verified_rows(out, configs)  # stored rows that fail the resume checks are left out
+    return _write_tables(out, configs, plan["groups"], rows, finalize=finalize)
 
 
 def _write_tables(out: Path, configs: Sequence[EpisodeConfig], groups: Sequence[str],
@@ -761,8 +1061,8 @@ def _write_tables(out: Path, configs: Sequence[EpisodeConfig], groups: Sequence[
     atomic_write_parquet(out / "episodes.parquet", df)
     atomic_write_csv(out / "episodes.csv", df)
     atomic_write_csv(out / "tolerance.csv", tol)
-    if finalize and len(rows) == len(ids):
-        for i in ids:
+    if finalize and len(rows) == len(ids) and not any(is_error_reason(r.get("fall_reason")) for r in rows):
+        for i in ids:  # every planned episode has an outcome, all in episodes.parquet now
             (out / PARTS_DIR / f"{i}.json").unlink(missing_ok=True)
     return df, tol
 
@@ -776,9 +1076,13 @@ def tolerance_table(df, configs: Sequence[EpisodeConfig]):
                          seeds succeed; NaN if none does
     frames_<L>           mean survived frames over the finished seeds at level L
     success_<L>          number of seeds successful at level L
-    complete             every planned episode of the row has finished; while not, a level
+    complete             every planned episode of the row has an outcome; while not, a level
                          with unfinished seeds and no failure stops the walk (unknown yet)
-    """
+    errors               planned episodes of the row that ended in error:* (no outcome: they
+                         count as unfinished, never as failures, and are rerun on resume)
+
+    The rule itself is deficit.results.tolerance_walk (also used by the report and the thesis
+    comparison)."""
     import numpy as np
     import pandas as pd
 
@@ -789,6 +1093,11 @@ def tolerance_table(df, configs: Sequence[EpisodeConfig]):
         d["levels"].setdefault(float(c.level), set()).add(int(c.seed))
     all_levels = sorted({float(c.level) for c in configs}, reverse=True)
     records = []
+    errored = df["fall_reason"].map(is_error_reason).astype(bool) if len(df) and "fall_reason" in df else None
+    n_errors = {}
+    if errored is not None and errored.any():
+        n_errors = df[errored].groupby(["motion", "target", "side"], sort=False).size().to_dict()
+        df = df[~errored]  # errors are not outcomes: those episodes have not finished
     by_key = {k: g for k, g in df.groupby(["motion", "target", "side"], sort=False)} if len(df) else {}
     for k, d in keys.items():
         g = by_key.get(k)
@@ -813,19 +1122,13 @@ def tolerance_table(df, configs: Sequence[EpisodeConfig]):
             per_level[L] = (n_done, n_succ, len(d["levels"][L]))
             if n_done < len(d["levels"][L]):
                 complete = False
-        tolerated = math.nan
-        failing = math.nan
-        for L in levels:
-            n_done, n_succ, n_plan = per_level[L]
-            if n_succ == n_plan:
-                tolerated = L
-                continue
-            if n_done - n_succ > 0:
-                failing = L
-            break  # a failure, or unfinished seeds: the walk down stops here
+        # a failure, or unfinished seeds: the walk down stops there
+        tolerated, failing = tolerance_walk([(L, n_succ, n_done, n_plan) for L, (n_done, n_succ, n_plan)
+                                             in per_level.items()])
         rec["tolerated_level"] = tolerated
         rec["first_failing_level"] = failing
         rec["complete"] = complete
+        rec["errors"] = int(n_errors.get(k, 0))
         for L in all_levels:
             lab = level_label(L)
             if L in per_level:
@@ -837,7 +1140,7 @@ def tolerance_table(df, configs: Sequence[EpisodeConfig]):
                 rec[f"success_{lab}"] = math.nan
         records.append(rec)
     cols = ["motion", "target", "side", "muscles", "seeds", "clip_frames", "tolerated_level",
-            "first_failing_level", "complete"]
+            "first_failing_level", "complete", "errors"]
     for L in all_levels:
         cols += [f"frames_{level_label(L)}", f"success_{level_label(L)}"]
     return pd.DataFrame(records, columns=cols)
@@ -859,18 +1162,56 @@ def _dir_lock(out: Path):
         os.close(fd)
 
 
-def check_dir(out: Path, plan: SweepPlan) -> dict[str, Any] | None:
+def _changed_files(manifest: Mapping[str, Any], files: Mapping[str, Mapping[str, str]] | None) -> list[str]:
+    """'FILE (sha256 abc -> def)' for the files recorded in the manifest that changed since."""
+    out = []
+    for kind, now in (files or {}).items():
+        before: dict[str, str] = {}  # the first run's files, then those of later runs (data moved since)
+        for rec in [manifest] + [r for r in manifest.get("runs") or [] if isinstance(r, dict)]:
+            before.update(((rec.get("files") or {}).get(kind)) or {})
+        for path, sha in now.items():
+            if path in before and before[path] != sha:
+                out.append(f"{path} (sha256 {str(before[path])[:12]} -> {sha[:12]})")
+    return out
+
+
+def check_output_dir(out: Path) -> None:
+    """Raise SweepError (naming the path) unless `out` can hold a sweep's results: it or its
+    nearest existing parent must be a writable directory (probed by creating and removing a
+    temporary file: permission bits say nothing when run as root). Creates nothing that stays."""
+    import tempfile
+
+    anc = out
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    if not anc.is_dir():
+        what = "is a file" if anc == out else f"is under {anc}, which is a file"
+        raise SweepError(f"--out {out}: {what}, not a directory; nothing was written")
+    probe_dirs = [anc] + [anc / d for d in (PARTS_DIR, TRACES_DIR) if anc == out and (anc / d).is_dir()]
+    for d in probe_dirs:
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=".write-probe.", suffix=".tmp", dir=d)
+            os.close(fd)
+            os.unlink(tmp)
+        except OSError as e:
+            raise SweepError(f"--out {out}: cannot write in {d} ({e.strerror or e}); nothing was written") from None
+
+
+def check_dir(out: Path, plan: SweepPlan, files: Mapping[str, Mapping[str, str]] | None = None) -> dict[str, Any] | None:
     """Raise SweepError unless `out` is new, empty, or holds this very sweep (same
-    fingerprint); returns its manifest if it has one. Touches nothing."""
+    fingerprint); returns its manifest if it has one. Touches nothing. `files` (the current
+    sha256 of the model files, clips and policies) lets a refusal say which file changed."""
     manifest_path = out / MANIFEST
     if manifest_path.exists():
         manifest = _read_json(manifest_path)
         if not isinstance(manifest, dict) or "fingerprint" not in manifest:
             raise SweepError(f"{out}: {MANIFEST} is unreadable; refusing to write here")
         if manifest["fingerprint"] != plan.fingerprint:
+            changed = _changed_files(manifest, files)
+            why = f" (changed since: {', '.join(changed)}; episodes are identified by file content)" if changed else ""
             raise SweepError(
                 f"{out} holds the results of a different sweep (fingerprint {manifest['fingerprint'][:12]}, "
-                f"this sweep {plan.fingerprint[:12]}); nothing was written. Use another --out."
+                f"this sweep {plan.fingerprint[:12]}){why}; nothing was written. Use another --out."
             )
         return manifest
     if out.exists() and not out.is_dir():
@@ -884,17 +1225,26 @@ def check_dir(out: Path, plan: SweepPlan) -> dict[str, Any] | None:
     return None
 
 
-def _prepare_dir(out: Path, plan: SweepPlan, character, run_info: dict[str, Any]) -> dict[str, Any]:
+def _prepare_dir(out: Path, plan: SweepPlan, character, run_info: dict[str, Any],
+                 files: Mapping[str, Mapping[str, str]] | None = None) -> dict[str, Any]:
     """Create or check the results directory; returns the manifest (already on disk)."""
     manifest_path = out / MANIFEST
-    files = _files_hashes(plan, character)
-    manifest = check_dir(out, plan)
+    files = dict(files) if files is not None else _files_hashes(plan, character)
+    manifest = check_dir(out, plan, files)
     if manifest is not None:
         warnings = []
         for kind, now in files.items():
-            if manifest.get("files", {}).get(kind, {}) != now:
-                warnings.append(f"{kind} files changed since the first run of this sweep")
+            # by content: a clip or policy identified by its sha256 may have moved since
+            if sorted(manifest.get("files", {}).get(kind, {}).values()) != sorted(now.values()):
+                changed = _changed_files(manifest, {kind: now})
+                warnings.append(f"{kind} files changed since the first run of this sweep"
+                                + (f": {', '.join(changed)}" if changed else ""))
         run_info["warnings"] = warnings
+        if manifest.get("config") != plan.experiment:  # same episodes, data moved: record where it is now
+            run_info["previous_config"] = manifest.get("config")
+            manifest["config"] = plan.experiment
+        if manifest.get("files") != files:
+            run_info["files"] = files  # the first run's stay in manifest["files"]
         manifest.setdefault("runs", []).append(run_info)
         manifest["complete"] = False
     else:
@@ -948,15 +1298,23 @@ class SweepSummary:
     tolerance: Any = None  # DataFrame
     errors: list[tuple[str, str]] = field(default_factory=list)  # (episode_id, message)
     warnings: list[str] = field(default_factory=list)  # e.g. model files changed since the first run
+    retried: int = 0  # episodes stored as error:* by an earlier run, run again now
+    rejected: list[tuple[str, str]] = field(default_factory=list)  # (episode_id, reason) set aside
+    errored: int = 0  # planned episodes whose stored result is error:* (no outcome) after this run
+    complete: bool = False  # every planned episode has an outcome (none missing, none error:*)
 
     def to_json(self) -> dict[str, Any]:
         return {
             "out_dir": str(self.out_dir),
             "fingerprint": self.fingerprint,
+            "complete": self.complete,
             "total": self.total,
             "skipped": self.skipped,
             "ran": self.ran,
             "failed": self.failed,
+            "retried": self.retried,
+            "errored": self.errored,
+            "rejected": [{"episode_id": e, "reason": r} for e, r in self.rejected],
             "interrupted": self.interrupted,
             "warnings": self.warnings,
             "wall_s": round(self.wall_s, 3),
@@ -990,9 +1348,17 @@ def run_sweep(
                 EpisodeResult; default deficit.sim.run_episode
     progress    called as progress(done, total, row) after each stored episode (row None at start)
 
-    Raises SweepError for a foreign results directory, UnknownNameError for bad names.
-    KeyboardInterrupt is re-raised after the finished episodes are consolidated."""
+    On resume, stored episodes are checked against the plan and their traces' sha256
+    (`verified_rows`): the ones that fail are set aside in rejected/ and run again, as are
+    episodes stored as error:* (their earlier tracebacks go to errors_history.json).
+
+    Raises SweepError for a foreign or unwritable results directory, a bad option, clip or
+    policy, UnknownNameError for bad names. KeyboardInterrupt is re-raised after the finished
+    episodes are consolidated."""
     t_start = time.perf_counter()
+    if episode_timeout_s is not None and not (isinstance(episode_timeout_s, (int, float))
+                                              and math.isfinite(episode_timeout_s) and episode_timeout_s > 0):
+        raise SweepError(f"--episode-timeout {episode_timeout_s!r}: expected a finite number of seconds > 0")
     if isinstance(experiment, SweepPlan):
         plan = experiment
     else:
@@ -1015,19 +1381,25 @@ def run_sweep(
     }
     if fn_ref == DEFAULT_EPISODE_FN:
         preflight(plan, character)
-    check_dir(out, plan)  # before the lock file is created: a refused directory stays untouched
+    files = _files_hashes(plan, character)
+    check_output_dir(out)
+    check_dir(out, plan, files)  # before the lock file is created: a refused directory stays untouched
     with _dir_lock(out):
-        manifest = _prepare_dir(out, plan, character, run_info)
+        manifest = _prepare_dir(out, plan, character, run_info, files)
         for d in (out / PARTS_DIR, out / TRACES_DIR):
             d.mkdir(exist_ok=True)
             remove_temp_files(d)
         remove_temp_files(out)
         ids = plan.episode_ids()
-        done = finished_rows(out, ids)
-        rows = dict(done)  # episode_id -> row: everything finished, kept for consolidation
-        todo = [c for c, i in zip(plan.configs, ids) if i not in done]
+        done, rejected = verified_rows(out, plan.configs, traces_expected=traces, set_aside=True)
+        retry = {i: r for i, r in done.items() if is_error_reason(r.get("fall_reason"))}
+        if retry:
+            _record_error_history(out, retry)
+        rows = dict(done)  # episode_id -> row: everything stored, kept for consolidation (errors until rerun)
+        todo = [c for c, i in zip(plan.configs, ids) if i not in done or i in retry]
         total = len(plan.configs)
-        n_done = len(done)
+        n_done = len(done) - len(retry)
+        run_info["reused"], run_info["retried"], run_info["rejected"] = n_done, len(retry), len(rejected)
         if progress:
             progress(n_done, total, None)
         ran = failed = 0
@@ -1072,18 +1444,32 @@ def run_sweep(
                 stream.close()  # stops the workers now, not when the traceback is freed
             t_end = time.perf_counter()
             df, tol = _write_tables(out, plan.configs, plan.groups, rows, finalize=True)
+            n_errored = sum(1 for i in ids if i in rows and is_error_reason(rows[i].get("fall_reason")))
+            complete = all(i in rows for i in ids) and n_errored == 0
             run_info["end_time"] = _now()
             run_info["ran"] = ran
-            run_info["status"] = "interrupted" if interrupted else ("complete" if n_done == total else "incomplete")
+            run_info["errored"] = n_errored
+            run_info["status"] = "interrupted" if interrupted else ("complete" if complete else "incomplete")
             manifest["end_time"] = run_info["end_time"]
-            manifest["complete"] = n_done == total
+            manifest["complete"] = complete
             manifest["runs"][-1] = run_info
             atomic_write_json(out / MANIFEST, manifest)
+    warnings = list(run_info.get("warnings", []))
+    if rejected:
+        shown = "; ".join(f"{e}: {r}" for e, r in rejected[:3]) + ("; ..." if len(rejected) > 3 else "")
+        warnings.append(f"{len(rejected)} stored episode result(s) failed the resume checks and were set aside in "
+                        f"{out / REJECTED_DIR} (see rejected.json there; nothing deleted), then run again: {shown}")
+    if n_errored:
+        warnings.append(_errored_warning(df, n_errored))
     return SweepSummary(
         out_dir=out,
         fingerprint=plan.fingerprint,
         total=total,
-        skipped=len(done),
+        skipped=len(done) - len(retry),
+        retried=len(retry),
+        rejected=rejected,
+        errored=n_errored,
+        complete=complete,
         ran=ran,
         failed=failed,
         interrupted=interrupted,
@@ -1093,17 +1479,39 @@ def run_sweep(
         episodes=df,
         tolerance=tol,
         errors=errors,
-        warnings=list(run_info.get("warnings", [])) + _baseline_warnings(df),
+        warnings=warnings + _baseline_warnings(df),
     )
 
 
+def _errored_warning(df, n_errored: int) -> str:
+    from collections import Counter
+
+    reasons = Counter(r for r in df["fall_reason"] if is_error_reason(r))
+    why = ", ".join(f"{r} x{n}" for r, n in sorted(reasons.items()))
+    return (f"{n_errored} episode(s) ended in an error ({why}): errors are not outcomes, so these episodes count "
+            "in no tolerance row (their rows are incomplete, not failed) and the sweep is not complete; rerun the "
+            "same command to run them again (tracebacks in errors.json)")
+
+
+def _record_error_history(out: Path, retry: Mapping[str, Mapping[str, Any]]) -> None:
+    """Append the error:* results about to be run again to errors_history.json (kept for good)."""
+    hist = _read_json(out / ERRORS_HISTORY)
+    hist = hist if isinstance(hist, list) else []
+    now = _now()
+    for eid, r in retry.items():
+        hist.append({"episode_id": eid, "fall_reason": r.get("fall_reason"), "error": r.get("_error", ""),
+                     "finished": r.get("_finished"), "retried": now})
+    atomic_write_json(out / ERRORS_HISTORY, hist)
+
+
 def _baseline_warnings(df) -> list[str]:
-    """Experiments that fail at 100 % strength (deficit.report.tables.baseline_failures)."""
+    """Experiments that fail at 100 % strength (deficit.report.tables.baseline_failures); episodes
+    that ended in an error are no outcome and do not count."""
     if df is None or len(df) == 0 or "success" not in df:
         return []
     from .report.tables import baseline_failures
 
-    return baseline_failures(df)
+    return baseline_failures(df[~df["fall_reason"].map(is_error_reason).astype(bool)])
 
 
 def load_episodes(out_dir: str | os.PathLike):

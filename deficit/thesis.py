@@ -84,20 +84,24 @@ et al. report. A trained policy may distribute the load differently.</li>
 
 
 def tolerance(rows, success_key: str = "success") -> tuple[float, float, dict]:
-    """(tolerated level, first failing level, {level: (successes, seeds, mean frames)}) of one target."""
-    by = {}
+    """(tolerated level, first failing level, {level: (successes, seeds, mean frames)}) of one target.
+
+    The sweep's rule (deficit.results.tolerance_walk): episodes that ended in error:* have no
+    outcome, so a level with one is undecided (it stops the walk) unless another seed failed."""
+    from .results import is_error_reason, tolerance_walk
+
+    by, planned = {}, {}
     for r in rows:
-        by.setdefault(float(r["level"]), []).append(r)
+        L = float(r["level"])
+        planned[L] = planned.get(L, 0) + 1
+        by.setdefault(L, [])
+        if not is_error_reason(r.get("fall_reason")):
+            by[L].append(r)
     levels = sorted(by, reverse=True)
-    tol, fail = math.nan, math.nan
-    for L in levels:
-        ok = all(bool(r[success_key]) for r in by[L])
-        if ok and math.isnan(fail):
-            tol = L
-        elif not ok and math.isnan(fail):
-            fail = L
-    stats = {L: (sum(bool(r[success_key]) for r in by[L]), len(by[L]),
-                 float(np.mean([r["survived_frames"] for r in by[L]]))) for L in levels}
+    k = {L: sum(bool(r[success_key]) for r in by[L]) for L in levels}
+    tol, fail = tolerance_walk([(L, k[L], len(by[L]), planned[L]) for L in levels])
+    stats = {L: (k[L], len(by[L]),
+                 float(np.mean([r["survived_frames"] for r in by[L]])) if by[L] else math.nan) for L in levels}
     return tol, fail, stats
 
 

@@ -80,6 +80,13 @@ _NEED = {"gluteus_medius_anterior": 0.5, "gluteus_medius_posterior": 0.5, "soleu
 def fake_episode(config: EpisodeConfig, *, traces: bool = True) -> EpisodeResult:
     """Deterministic in (config, seed); options steer failures for the tests."""
     opts = config.options
+    # FAKE_EPISODE_BREAK="target=crash,other=raise": break those targets below full strength, steered
+    # from outside the config (a config change would change the episode ids) so that a rerun "fixes" it
+    breaks = dict(b.split("=") for b in os.environ.get("FAKE_EPISODE_BREAK", "").split(",") if "=" in b)
+    if config.level < 1.0 and breaks.get(config.target) == "crash":
+        os._exit(3)
+    if config.level < 1.0 and breaks.get(config.target) == "raise":
+        raise RuntimeError("transient trouble")
     time.sleep(float(os.environ.get("FAKE_EPISODE_SLEEP_S", opts.get("sleep_s", 0.0))))
     busy_until = time.perf_counter() + float(os.environ.get("FAKE_EPISODE_BUSY_S", 0.0))
     while time.perf_counter() < busy_until:  # CPU-bound, like a real episode
@@ -97,7 +104,7 @@ def fake_episode(config: EpisodeConfig, *, traces: bool = True) -> EpisodeResult
     weakest = min(config.strength.values(), default=1.0)
     # a seed-dependent margin, so that levels near the threshold differ across seeds
     ok = weakest + 0.06 * rng.standard_normal() >= need and config.target not in opts.get("fail_all_for", [])
-    frames = CLIP_FRAMES if ok else int(CLIP_FRAMES * 0.9 * weakest / max(need, 1e-6))
+    frames = CLIP_FRAMES if ok else min(CLIP_FRAMES - 1, int(CLIP_FRAMES * 0.9 * weakest / max(need, 1e-6)))
     ch = FakeCharacter()
     n = 24
     act = rng.random((n, len(ch.muscle_names))).astype(np.float32) * 0.5
@@ -153,8 +160,10 @@ def reference(exp) -> pd.DataFrame:
 
 
 def numbers(df: pd.DataFrame) -> pd.DataFrame:
-    """Everything but wall-clock time: what determinism and resume must reproduce."""
-    return df.drop(columns=["wall_time_s"]).reset_index(drop=True)
+    """Everything but wall-clock time and the trace files' hashes (`reference` writes no traces;
+    the tests that compare stored sweeps compare the hashes too): what determinism and resume must
+    reproduce."""
+    return df.drop(columns=["wall_time_s", "trace_sha256"]).reset_index(drop=True)
 
 
 # --------------------------------------------------------------------------------------------
@@ -370,6 +379,7 @@ def test_two_workers_and_dask_give_identical_results(tmp_path):
     one = run_sweep(exp, tmp_path / "w1", episode_fn=FAKE, character=FakeCharacter(), workers=1)
     two = run_sweep(exp, tmp_path / "w2", episode_fn=FAKE, character=FakeCharacter(), workers=2)
     pd.testing.assert_frame_equal(numbers(one.episodes), numbers(two.episodes))
+    assert (one.episodes.trace_sha256 == two.episodes.trace_sha256).all() and (one.episodes.trace_sha256 != "").all()
     pd.testing.assert_frame_equal(numbers(one.episodes), numbers(reference(exp)))
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=None, silence_logs=40) as cluster:
@@ -508,6 +518,442 @@ def test_bench_sweep_reports_throughput(monkeypatch):
     # give 1.0. Overall, start-up included, measured 1.39 on a busy machine (ideal 2.0, turns 1.0).
     assert r["steady_speedup"] > 1.5, r["workers"]
     assert r["speedup"] > 1.15, r["workers"]
+
+
+# --------------------------------------------------------------------------------------------
+# Results that must not silently go wrong (issue 13)
+
+
+def _clean_tolerance(exp, tmp_path, name="clean"):
+    return run_sweep(exp, tmp_path / name, episode_fn=FAKE, character=FakeCharacter()).tolerance
+
+
+def test_errored_episodes_are_no_outcome_and_are_retried(tmp_path, monkeypatch):
+    """A killed worker (error:WorkerDied) and a raising episode (error:RuntimeError) are not
+    failures: their rows are incomplete (no false first failing level), the sweep is not complete,
+    and the next run retries them, keeping the old tracebacks; then the tables equal a clean run's."""
+    exp = make_exp(groups=["gluteus_medius", "trunk", "hip_flexors"], levels=[1.0, 0.6, 0.2], seeds=2)
+    out = tmp_path / "r"
+    monkeypatch.setenv("FAKE_EPISODE_BREAK", "trunk=crash,hip_flexors=raise")
+    s = run_sweep(exp, out, episode_fn=FAKE, character=FakeCharacter(), workers=2)
+    assert s.ran == 18 and s.errored == 8 and not s.complete and s.failed == 8
+    tol = s.tolerance.set_index("target")
+    # trunk and hip flexors succeed at 100 %; every weaker episode errored: nothing failed
+    for t in ("trunk", "hip_flexors"):
+        assert tol.loc[t, "tolerated_level"] == 1.0, tol.loc[t]
+        assert math.isnan(tol.loc[t, "first_failing_level"]) and not tol.loc[t, "complete"]
+        assert tol.loc[t, "errors"] == 4 and tol.loc[t, "success_0.6"] == 0 and math.isnan(tol.loc[t, "frames_0.6"])
+    assert bool(tol.loc["gluteus_medius", "complete"]) and tol.loc["gluteus_medius", "errors"] == 0
+    csv = pd.read_csv(out / "tolerance.csv").set_index("target")
+    assert not csv.loc["trunk", "complete"] and math.isnan(csv.loc["trunk", "first_failing_level"])
+    assert any("8 episode(s) ended in an error" in w and "error:WorkerDied x4" in w
+               and "error:RuntimeError x4" in w and "rerun" in w for w in s.warnings), s.warnings
+    assert not [w for w in s.warnings if "fails at 100 %" in w]
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["complete"] is False and man["runs"][-1]["status"] == "incomplete"
+    assert s.to_json()["complete"] is False and s.to_json()["errored"] == 8
+    errors = json.loads((out / "errors.json").read_text())
+    assert len(errors) == 8 and sum("transient trouble" in v for v in errors.values()) == 4
+    assert len(list((out / "parts").glob("*.json"))) == 18, "an incomplete sweep keeps its parts"
+    # the cause is fixed: the rerun retries exactly the errored episodes
+    monkeypatch.delenv("FAKE_EPISODE_BREAK")
+    again = run_sweep(exp, out, episode_fn=FAKE, character=FakeCharacter(), workers=2)
+    assert (again.retried, again.ran, again.skipped, again.errored) == (8, 8, 10, 0) and again.complete
+    history = json.loads((out / "errors_history.json").read_text())
+    assert len(history) == 8 and {h["fall_reason"] for h in history} == {"error:WorkerDied", "error:RuntimeError"}
+    assert sum("transient trouble" in h["error"] for h in history) == 4
+    assert json.loads((out / "errors.json").read_text()) == {}
+    assert json.loads((out / "manifest.json").read_text())["complete"] is True
+    pd.testing.assert_frame_equal(numbers(again.episodes), numbers(reference(exp)))
+    pd.testing.assert_frame_equal(again.tolerance, _clean_tolerance(exp, tmp_path))
+    # a third run reuses everything
+    third = run_sweep(exp, out, episode_fn=FAKE, character=FakeCharacter())
+    assert (third.ran, third.retried, third.skipped) == (0, 0, 18), third.rejected
+
+
+def test_timeout_is_retried_not_a_failure(tmp_path):
+    exp = make_exp(groups=["trunk"], levels=[1.0, 0.5], seeds=1, options={"hang_for": ["trunk"]})
+    s = run_sweep(exp, tmp_path / "r", episode_fn=FAKE, character=FakeCharacter(), episode_timeout_s=1.0)
+    row = s.tolerance.iloc[0]
+    assert s.errored == 1 and not s.complete and not row.complete and math.isnan(row.first_failing_level)
+    assert row.tolerated_level == 1.0
+
+
+def test_diverged_stays_an_outcome(tmp_path):
+    exp = make_exp(groups=["hip_flexors"], levels=[1.0, 0.5], seeds=1, options={"diverge_for": ["hip_flexors"]})
+    s = run_sweep(exp, tmp_path / "r", episode_fn=FAKE, character=FakeCharacter())
+    row = s.tolerance.iloc[0]
+    assert s.complete and s.errored == 0 and row.complete and row.first_failing_level == 1.0
+    again = run_sweep(exp, tmp_path / "r", episode_fn=FAKE, character=FakeCharacter())
+    assert (again.ran, again.retried) == (0, 0)
+
+
+def _corpus_rows(rng, n_levels=4, n_seeds=3):
+    """Random per-level outcomes with errors and divergences: (configs, rows)."""
+    cfgs, rows = [], []
+    levels = [1.0, 0.8, 0.6, 0.4, 0.2][:n_levels]
+    for L in levels:
+        for seed in range(n_seeds):
+            c = EpisodeConfig(motion="m", strength={"a": L}, target="a", level=L, seed=seed)
+            cfgs.append(c)
+            kind = rng.choice(["ok", "ok", "ok", "fail", "error", "diverged", "missing"])
+            if kind == "missing":
+                continue
+            rows.append({"episode_id": c.episode_id(), "motion": "m", "target": "a", "muscles": "a", "side": "both",
+                         "level": L, "seed": seed, "success": kind == "ok",
+                         "survived_frames": 60 if kind == "ok" else (0 if kind == "error" else 30),
+                         "clip_frames": 60,
+                         "fall_reason": {"ok": "", "fail": "pelvis_low", "error": "error:WorkerDied",
+                                         "diverged": "diverged"}[kind]})
+    return cfgs, rows
+
+
+def _expected_tolerance(rows, levels, n_seeds):
+    """The rule written out plainly: walk down; a level is decided when every seed has an
+    outcome (errors have none) or one seed failed."""
+    tol, fail = math.nan, math.nan
+    for L in levels:
+        at = [r for r in rows if r["level"] == L and not r["fall_reason"].startswith("error:")]
+        if any(not r["success"] for r in at):
+            fail = L
+            break
+        if len(at) == n_seeds:
+            tol = L
+            continue
+        break
+    return tol, fail
+
+
+def test_one_tolerance_rule_for_sweep_report_and_thesis():
+    """tolerance.csv, the report's recomputed table and the thesis comparison agree on a random
+    corpus of outcomes with errors (no outcome), divergences (failures) and missing episodes."""
+    from deficit.report.tables import baseline_failures, compute_tolerance
+    from deficit.thesis import tolerance as thesis_tolerance
+
+    rng = np.random.default_rng(7)
+    n_err = 0
+    for _ in range(150):
+        cfgs, rows = _corpus_rows(rng)
+        levels = sorted({c.level for c in cfgs}, reverse=True)
+        want_tol, want_fail = _expected_tolerance(rows, levels, 3)
+        df = pd.DataFrame(rows, columns=["episode_id", "motion", "target", "muscles", "side", "level", "seed",
+                                         "success", "survived_frames", "clip_frames", "fall_reason"])
+        n_err += int(df.fall_reason.str.startswith("error:").sum())
+        sw = tolerance_table(df, cfgs).iloc[0]
+        complete = len(rows) == len(cfgs) and not df.fall_reason.str.startswith("error:").any()
+        assert bool(sw.complete) == complete
+        np.testing.assert_equal((sw.tolerated_level, sw.first_failing_level), (want_tol, want_fail))
+        if len(df):
+            rep = compute_tolerance(df, expected_seeds=3).iloc[0]
+            np.testing.assert_equal((rep.tolerated_level, rep.first_failing_level), (want_tol, want_fail))
+            assert bool(rep.incomplete) == (not complete)
+            if len(rows) == len(cfgs):  # the thesis reads complete sweeps
+                th_tol, th_fail, _ = thesis_tolerance(rows)
+                np.testing.assert_equal((th_tol, th_fail), (want_tol, want_fail))
+            full = df[df.level == 1.0]
+            warned = bool(baseline_failures(df))
+            assert warned == bool(((~full.success) & ~full.fall_reason.str.startswith("error:")).any())
+    assert n_err > 50  # the corpus really holds errors
+
+
+def _interrupted(tmp_path, exp, n=8):
+    out = tmp_path / "r"
+    seen = []
+
+    def stop(done, total, row):
+        if row is not None:
+            seen.append(row["episode_id"])
+            if len(seen) == n:
+                raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(exp, out, episode_fn=FAKE, character=FakeCharacter(), progress=stop)
+    return out, seen
+
+
+def test_invalid_parts_and_traces_are_set_aside_and_rerun(tmp_path):
+    """A malformed-results corpus made here: parts with impossible values or another identity,
+    foreign and unreadable parts, deleted, truncated and swapped traces. Each is moved to
+    rejected/ with a reason (nothing deleted) and its episode is run again."""
+    exp = make_exp()  # 16 episodes
+    out, done = _interrupted(tmp_path, exp, n=12)
+    parts, traces = out / "parts", out / "traces"
+    part = {eid: json.loads((parts / f"{eid}.json").read_text()) for eid in done}
+
+    def rewrite(eid, **change):
+        (parts / f"{eid}.json").write_text(json.dumps({**part[eid], **change}))
+
+    rewrite(done[0], level=7.5)
+    rewrite(done[1], survived_frames=-999)
+    rewrite(done[2], seed=99)
+    rewrite(done[3], target="trunk")
+    rewrite(done[4], episode_id="0123456789abcdef")
+    rewrite(done[5], success="yes")
+    (traces / f"{done[6]}.parquet").unlink()
+    data = (traces / f"{done[7]}.parquet").read_bytes()
+    (traces / f"{done[7]}.parquet").write_bytes(data[: len(data) // 2])
+    (traces / f"{done[8]}.parquet").write_bytes((traces / f"{done[9]}.parquet").read_bytes())
+    (parts / "feedfacecafebeef.json").write_text(json.dumps({**part[done[10]], "episode_id": "feedfacecafebeef"}))
+    (parts / "0000000000000000.json").write_text("{not json")
+    kept = set(done[9:])  # untouched ones (done[10]'s own part is fine)
+    # as after a SIGKILL before the first consolidation: the parts are the only record
+    import shutil
+
+    shutil.copytree(out, tmp_path / "with_table")
+    for f in ("episodes.parquet", "episodes.csv", "tolerance.csv"):
+        (out / f).unlink()
+    ran = []
+    s = run_sweep(exp, out, episode_fn=FAKE, character=FakeCharacter(),
+                  progress=lambda d, t, r: r is not None and ran.append(r["episode_id"]))
+    reasons = dict(s.rejected)
+    assert set(reasons) == set(done[:9]) | {"feedfacecafebeef", "0000000000000000"}, reasons
+    assert "level 7.5" in reasons[done[0]] and "survived_frames -999" in reasons[done[1]]
+    assert "seed 99" in reasons[done[2]] and "target 'trunk'" in reasons[done[3]]
+    assert "0123456789abcdef" in reasons[done[4]] and "success 'yes'" in reasons[done[5]]
+    assert "missing" in reasons[done[6]] and "sha256" in reasons[done[7]] and "sha256" in reasons[done[8]]
+    assert "plan" in reasons["feedfacecafebeef"] and "readable" in reasons["0000000000000000"]
+    assert set(ran) == set(exp_ids(exp)) - kept and s.complete and s.ran == 16 - len(kept)
+    assert any("set aside" in w and "rejected" in w for w in s.warnings)
+    # nothing deleted: every rejected part is in rejected/, with the reasons in rejected.json
+    rej = out / "rejected"
+    index = json.loads((rej / "rejected.json").read_text())
+    assert {e["episode_id"] for e in index} == set(reasons)
+    names = {p.name for p in rej.iterdir()}
+    for e in index:
+        assert e["reason"] == reasons[e["episode_id"]] and set(e["files"]) <= names
+    assert json.loads(next(rej.glob(f"{done[0]}.*.json")).read_text())["level"] == 7.5
+    assert len(next(rej.glob(f"{done[7]}.*.parquet")).read_bytes()) == len(data) // 2  # the truncated trace kept
+    pd.testing.assert_frame_equal(numbers(s.episodes), numbers(reference(exp)))
+    # every stored trace is the one its row names
+    from deficit.results import sha256_file
+
+    for eid, sha in zip(s.episodes.episode_id, s.episodes.trace_sha256):
+        assert sha256_file(traces / f"{eid}.parquet") == sha
+    again = run_sweep(exp, out, episode_fn=FAKE, character=FakeCharacter())
+    assert again.ran == 0 and again.rejected == []
+    # with the consolidated table still there, a bad part falls back to its (valid) row there:
+    # no rerun; a bad trace is bad for both, so those episodes run again
+    ran.clear()
+    t = run_sweep(exp, tmp_path / "with_table", episode_fn=FAKE, character=FakeCharacter(),
+                  progress=lambda d, t, r: r is not None and ran.append(r["episode_id"]))
+    assert set(dict(t.rejected)) == set(reasons)
+    assert set(ran) == set(exp_ids(exp)) - set(done) | set(done[6:9]), ran
+    pd.testing.assert_frame_equal(numbers(t.episodes), numbers(reference(exp)))
+
+
+def exp_ids(exp):
+    return expand(exp, FakeCharacter()).episode_ids()
+
+
+def test_complete_sweep_checks_its_consolidated_rows(tmp_path):
+    """After a sweep completes (parts folded into episodes.parquet), a deleted trace or an edited
+    row is still noticed: the row records its trace's sha256."""
+    exp = make_exp(seeds=1)
+    out = tmp_path / "r"
+    s = run_sweep(exp, out, episode_fn=FAKE, character=FakeCharacter())
+    assert s.complete and not list((out / "parts").glob("*.json"))
+    ep = pd.read_parquet(out / "episodes.parquet")
+    a, b = ep.episode_id.iloc[0], ep.episode_id.iloc[3]
+    (out / "traces" / f"{a}.parquet").unlink()
+    ep.loc[ep.episode_id == b, "level"] = 0.5
+    ep.to_parquet(out / "episodes.parquet")
+    again = run_sweep(exp, out, episode_fn=FAKE, character=FakeCharacter())
+    assert dict(again.rejected).keys() == {a, b} and again.ran == 2 and again.complete
+    pd.testing.assert_frame_equal(numbers(again.episodes), numbers(s.episodes))
+    assert (out / "traces" / f"{a}.parquet").is_file()
+
+
+def test_rows_from_before_trace_hashes_are_still_checked(tmp_path):
+    """Results stored before trace_sha256 existed (no such column) resume without reruns when
+    their traces are whole, and a missing or truncated trace is still caught."""
+    exp = make_exp(seeds=1)
+    out = tmp_path / "r"
+    run_sweep(exp, out, episode_fn=FAKE, character=FakeCharacter())
+    ep = pd.read_parquet(out / "episodes.parquet").drop(columns=["trace_sha256"])
+    ep.to_parquet(out / "episodes.parquet")
+    a, b = ep.episode_id.iloc[1], ep.episode_id.iloc[2]
+    (out / "traces" / f"{a}.parquet").unlink()
+    data = (out / "traces" / f"{b}.parquet").read_bytes()
+    (out / "traces" / f"{b}.parquet").write_bytes(data[:100])
+    s = run_sweep(exp, out, episode_fn=FAKE, character=FakeCharacter())
+    assert dict(s.rejected).keys() == {a, b} and s.ran == 2
+    assert (s.episodes.trace_sha256.str.len() == 64).all()  # recorded from now on
+
+
+def test_episode_identity_is_content_not_path(tmp_path):
+    """Moving a clip (and a policy) keeps the episode ids, so the sweep resumes; editing the clip
+    in place changes them, so its old results are refused, naming the file. Built-in motion names
+    keep the ids they always had."""
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "mine.bvh").write_text("HIERARCHY\nROOT a\n")
+    (data / "p.pt").write_bytes(b"weights")
+
+    def exp_at(d):
+        return apply_overrides(None, motions=[str(d / "mine.bvh")], groups=["trunk"], levels=[1.0, 0.5], seeds=1,
+                               policy=str(d / "p.pt"))
+
+    out = tmp_path / "r"
+    first = run_sweep(exp_at(data), out, episode_fn=FAKE, character=FakeCharacter())
+    ids = set(first.episodes.episode_id)
+    cfg = expand(exp_at(data), FakeCharacter()).configs[0]
+    assert set(cfg.identity) == {"motion", "policy"} and cfg.identity["motion"].startswith("sha256:")
+    moved = tmp_path / "elsewhere" / "data"
+    moved.parent.mkdir()
+    data.rename(moved)
+    again = run_sweep(exp_at(moved), out, episode_fn=FAKE, character=FakeCharacter())
+    assert (again.ran, again.skipped) == (0, 2) and set(again.episodes.episode_id) == ids
+    assert set(again.episodes.motion) == {str(moved / "mine.bvh")}  # rows follow the data
+    assert not [w for w in again.warnings if "changed" in w]
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["config"]["motions"][0]["motion"] == str(moved / "mine.bvh")
+    (moved / "mine.bvh").write_text("HIERARCHY\nROOT b\n")
+    with pytest.raises(SweepError, match=r"different sweep.*mine\.bvh \(sha256"):
+        run_sweep(exp_at(moved), out, episode_fn=FAKE, character=FakeCharacter())
+    # built-in names: no identity, the historical ids
+    c = expand(make_exp(seeds=1), FakeCharacter()).configs[0]
+    assert c.identity == {}
+    assert c.episode_id() == EpisodeConfig(**{k: v for k, v in c.to_dict().items() if k != "identity"}).episode_id()
+
+
+def test_missing_clip_path_is_refused_by_expand(tmp_path):
+    clip = tmp_path / "gone.bvh"
+    clip.write_text("x")
+    exp = apply_overrides(None, motions=[str(clip)], groups=["trunk"], levels=[1.0])
+    clip.unlink()
+    with pytest.raises(SweepError, match="gone.bvh"):
+        expand(exp, FakeCharacter())
+
+
+def test_bad_options_are_refused_before_any_episode(tmp_path):
+    """The real episode function: an unknown option or a bad value stops the sweep before the
+    first episode (nothing written), naming the option, the value and what was expected."""
+    for options, message in [({"coordinatr": "network"}, "coordinatr: unknown option; closest: coordinator"),
+                             ({"sim_hz": "fast"}, "sim_hz: 'fast': expected a physics rate in Hz between 60"),
+                             ({"fatigue": "yes"}, "fatigue: 'yes': expected true or false"),
+                             ({"coordinator_every": 0}, "coordinator_every: 0: expected an integer >= 1"),
+                             ({"layer": "wholebody"}, "layer: 'wholebody': expected deepmimic_walk, tracking")]:
+        exp = make_exp(groups=["trunk"], levels=[1.0], seeds=1, options=options)  # bypasses file validation
+        with pytest.raises(SweepError) as e:
+            run_sweep(exp, tmp_path / "r", character=FakeCharacter())
+        assert message in str(e.value) and "\n" not in str(e.value), str(e.value)
+        assert not (tmp_path / "r").exists()
+    with pytest.raises(SweepError, match="--episode-timeout 0"):
+        run_sweep(make_exp(), tmp_path / "r", episode_fn=FAKE, character=FakeCharacter(), episode_timeout_s=0)
+    with pytest.raises(SweepError, match="--episode-timeout nan"):
+        run_sweep(make_exp(), tmp_path / "r", episode_fn=FAKE, character=FakeCharacter(),
+                  episode_timeout_s=float("nan"))
+    assert not (tmp_path / "r").exists()
+
+
+def _app():
+    import typer
+
+    from deficit.cli.sweep import sweep
+
+    app = typer.Typer()
+    app.command()(sweep)
+    return app
+
+
+def test_cli_refuses_bad_inputs_before_any_episode(tmp_path, monkeypatch):
+    """exit 2 and one line naming the file/field/value, before any episode, for a corpus of bad
+    inputs written here; the real episode function and character (nothing is simulated)."""
+    from typer.testing import CliRunner
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "garbage.pt").write_bytes(b"\x80\x04not a checkpoint")
+    (tmp_path / "garbage.bvh").write_text("HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0 zero\n")
+    cases = {
+        "options.yaml": ("motions: [walk]\ngroups: [gluteus_medius]\noptions: {coordinatr: network}\n",
+                         "options.yaml: options: coordinatr: unknown option; closest: coordinator"),
+        "hz.yaml": ("motions: [balance]\ngroups: [gluteus_medius]\noptions:\n  sim_hz: fast\n",
+                    "hz.yaml: options: sim_hz: 'fast': expected a physics rate"),
+        "seeds.yaml": ("motions: [walk]\ngroups: [gluteus_medius]\nseeds: three\n",
+                       "seeds.yaml: seeds: 'three': expected a count (an integer >= 1) or a list of seeds"),
+        "neg.yaml": ("motions: [walk]\ngroups: [gluteus_medius]\nseeds: [0, -5]\n",
+                     "neg.yaml: seeds: seed -5 is not a non-negative integer"),
+        "policy.yaml": ("motions: [balance]\ngroups: [gluteus_medius]\npolicy: garbage.pt\n", "garbage.pt"),
+        "clip.yaml": ("motions: [garbage.bvh]\ngroups: [gluteus_medius]\n", "garbage.bvh"),
+    }
+    run = CliRunner().invoke
+    for name, (text, message) in cases.items():
+        (tmp_path / name).write_text(text)
+        r = run(_app(), ["--config", name, "--out", "o"])
+        assert r.exit_code == 2, (name, r.output)
+        assert message in r.output, (name, r.output)
+        lines = [ln for ln in r.output.splitlines() if ln.strip()]
+        assert len(lines) == 1 and lines[0].startswith("error:"), (name, r.output)
+        assert not (tmp_path / "o").exists(), name
+    (tmp_path / "latin1.yaml").write_bytes("motions: [walk]\n# Müller\n".encode("latin-1"))
+    r = run(_app(), ["--config", "latin1.yaml"])
+    assert r.exit_code == 2 and "latin1.yaml: line 2: not UTF-8 text" in r.output, r.output
+    for flags, message in [(["--episode-timeout", "0"], "--episode-timeout 0"),
+                           (["--episode-timeout", "nan"], "--episode-timeout nan"),
+                           (["--duration", "inf"], "--duration: Input should be a finite number"),
+                           (["--seeds", "-5"], "--seeds")]:
+        r = run(_app(), ["--motion", "balance", "--group", "gluteus_medius", "--out", "o", *flags])
+        assert r.exit_code == 2 and message in r.output, (flags, r.output)
+        assert not (tmp_path / "o").exists()
+
+
+def test_cli_out_under_a_file_or_unwritable_and_workers_capped(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    import tempfile
+
+    monkeypatch.chdir(tmp_path)
+    base = ["--motion", "walk", "--group", "trunk", "--levels", "1,0.5", "--episode-fn", FAKE,
+            "--character", "test_sweep:FakeCharacter"]
+    run = CliRunner().invoke
+    (tmp_path / "afile").write_text("mine")
+    r = run(_app(), [*base, "--out", "afile/sub"])
+    assert r.exit_code == 2 and "--out afile/sub: is under afile, which is a file" in r.output, r.output
+    assert (tmp_path / "afile").read_text() == "mine"
+    r = run(_app(), [*base, "--out", "afile"])
+    assert r.exit_code == 2 and "--out afile: is a file" in r.output, r.output
+    # a complete sweep in a directory that became read-only (simulated: this may run as root)
+    r = run(_app(), [*base, "--out", "done"])
+    assert r.exit_code == 0, r.output
+    before = {p: p.read_bytes() for p in (tmp_path / "done").rglob("*") if p.is_file()}
+    real = tempfile.mkstemp
+
+    def refuse(*a, dir=None, **kw):
+        if dir is not None and Path(dir).resolve().is_relative_to((tmp_path / "done").resolve()):
+            raise PermissionError(13, "Permission denied", str(dir))
+        return real(*a, dir=dir, **kw)
+
+    monkeypatch.setattr(tempfile, "mkstemp", refuse)
+    r = run(_app(), [*base, "--out", "done"])
+    assert r.exit_code == 2 and "--out done: cannot write in done (Permission denied)" in r.output, r.output
+    assert {p: p.read_bytes() for p in (tmp_path / "done").rglob("*") if p.is_file()} == before
+    monkeypatch.setattr(tempfile, "mkstemp", real)
+    # --workers above the cores: capped, with a warning; same results
+    cores = len(os.sched_getaffinity(0))
+    r = run(_app(), [*base, "--out", "many", "--workers", str(cores + 3), "--json"])
+    assert r.exit_code == 0, r.output
+    assert f"--workers {cores + 3}: " in r.output and f"using {cores} workers" in r.output
+    assert json.loads((tmp_path / "many" / "manifest.json").read_text())["runs"][-1]["workers"] == cores
+    r = run(_app(), ["--help"])
+    assert "capped" in r.output
+
+
+def test_cli_json_says_incomplete_while_errors_remain(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("FAKE_EPISODE_BREAK", "trunk=raise")
+    base = ["--motion", "walk", "--group", "trunk", "--levels", "1,0.5", "--out", "o", "--json", "--episode-fn",
+            FAKE, "--character", "test_sweep:FakeCharacter"]
+    r = CliRunner().invoke(_app(), base)
+    assert r.exit_code == 0, r.output
+    js = json.loads(r.stdout[: r.stdout.index("\n}\n") + 2])
+    assert js["complete"] is False and js["errored"] == 1 and js["tolerance"][0]["complete"] is False
+    assert "INCOMPLETE" in r.output and "1 episode(s) ended in an error" in r.output
+    monkeypatch.delenv("FAKE_EPISODE_BREAK")
+    r = CliRunner().invoke(_app(), base)
+    js = json.loads(r.stdout[: r.stdout.index("\n}\n") + 2])
+    assert js["complete"] is True and js["retried"] == 1 and js["errored"] == 0 and js["ran"] == 1
 
 
 # --------------------------------------------------------------------------------------------

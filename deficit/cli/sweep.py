@@ -19,13 +19,23 @@ def _fmt_level(x) -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{float(x) * 100:.0f}%"
 
 
+def _summary_title(summary) -> str:
+    retried = f", {summary.retried} of them retried after an error" if summary.retried else ""
+    rejected = f", {len(summary.rejected)} set aside as invalid and rerun" if summary.rejected else ""
+    state = "complete" if summary.complete else (
+        f"INCOMPLETE: {summary.errored} episode(s) ended in an error, rerun to retry them" if summary.errored
+        else "incomplete")
+    return (f"{summary.out_dir}  ({summary.total} episodes: {summary.skipped} reused, {summary.ran} run{retried}"
+            f"{rejected}, {summary.failed} failed to run or diverged; {state})")
+
+
 def _summary_table(summary):
     from rich.table import Table
+    from rich.text import Text
 
     tol = summary.tolerance
     levels = [c[len("frames_"):] for c in tol.columns if c.startswith("frames_")]
-    table = Table(title=f"{summary.out_dir}  ({summary.total} episodes: {summary.skipped} reused, "
-                        f"{summary.ran} run, {summary.failed} errors)")
+    table = Table(title=Text(_summary_title(summary)))  # Text: paths and names shown verbatim, never markup
     for col in ("motion", "target", "side", "tolerated", "first failing"):
         table.add_column(col)
     for lab in levels:
@@ -40,8 +50,31 @@ def _summary_table(summary):
             else:
                 fr = "-" if math.isnan(f) else f"{f:.0f}"
                 cells.append(f"{int(s)}/{int(r['seeds'])} ({fr})")
-        table.add_row(*cells)
+        if "errors" in tol.columns and int(r.get("errors", 0) or 0):
+            cells[3] += f" (incomplete: {int(r['errors'])} error)"
+        table.add_row(*[Text(c) for c in cells])
     return table
+
+
+def _warn(msg: str) -> None:
+    from ._common import warn  # verbatim: no rich markup in paths or messages
+
+    warn(msg)
+
+
+def cap_workers(workers: int) -> tuple[int, str | None]:
+    """(workers, warning) with workers capped to the cores this process may run on: one
+    episode is single-threaded, so more local workers than cores only share them."""
+    import os
+
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    if workers <= cores:
+        return workers, None
+    return cores, (f"--workers {workers}: this machine gives this process {cores} core(s); using {cores} workers "
+                   "(more would only share the cores; the results do not depend on the number of workers)")
 
 
 def _load_ref(ref: str):
@@ -58,14 +91,14 @@ def sweep(
     side: Annotated[Optional[list[str]], typer.Option("--side", help="left, right or both (default both); repeatable.")] = None,
     levels: Annotated[Optional[str], typer.Option("--levels", help="Strength levels in [0, 1], e.g. '1,0.8,0.6,0.4,0.2' (the default).")] = None,
     seeds: Annotated[Optional[int], typer.Option("--seeds", min=1, help="Seeds per level: 0..N-1 (default 1).")] = None,
-    workers: Annotated[int, typer.Option("--workers", "-j", min=1, help="Local worker processes.")] = 1,
+    workers: Annotated[int, typer.Option("--workers", "-j", min=1, help="Local worker processes; more than the cores this process may use are capped to that number (with a warning).")] = 1,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Results directory (default results/<motion>-<fingerprint>). Rerun to resume.")] = None,
     policy: Annotated[Optional[str], typer.Option("--policy", help="Policy checkpoint (default: the motion's packaged policy).")] = None,
     model: Annotated[Optional[str], typer.Option("--model", help="Character name (default humanoid).")] = None,
     config: Annotated[Optional[Path], typer.Option("--config", "-c", help="Experiment YAML; flags override it.")] = None,
     scheduler: Annotated[Optional[str], typer.Option("--scheduler", help="Dask scheduler address tcp://HOST:PORT instead of local workers.")] = None,
     duration: Annotated[Optional[float], typer.Option("--duration", help="Simulated seconds per episode (default: clip + hold).")] = None,
-    episode_timeout: Annotated[Optional[float], typer.Option("--episode-timeout", help="Wall s after which a local episode is recorded as error:Timeout.")] = None,
+    episode_timeout: Annotated[Optional[float], typer.Option("--episode-timeout", help="Wall s after which a local episode is recorded as error:Timeout (retried on resume).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout (progress goes to stderr).")] = False,
     episode_fn: Annotated[Optional[str], typer.Option("--episode-fn", hidden=True)] = None,
     character_ref: Annotated[Optional[str], typer.Option("--character", hidden=True)] = None,
@@ -112,6 +145,10 @@ def sweep(
             out = Path("results") / f"{stem}-{plan.fingerprint[:8]}"
     except (ExperimentError, SweepError, KeyError, FileNotFoundError, NotImplementedError, ValueError) as e:
         fail(str(e) if not isinstance(e, KeyError) or isinstance(e, SweepError) else str(e.args[0]))
+    if scheduler is None:
+        workers, capped = cap_workers(workers)
+        if capped:
+            _warn(capped)
 
     progress = Progress(
         TextColumn("[bold]{task.description}"),
@@ -128,6 +165,7 @@ def sweep(
 
     def on_progress(done: int, total: int, row) -> None:
         if row is None:  # start: already-finished episodes do not count toward the ETA
+            progress.start()  # only now: the checks before the first episode print plain errors
             state["first"] = done
             progress.reset(task, total=total - done, completed=0)
             progress.update(task, description=f"sweep ({done} reused)" if done else "sweep")
@@ -135,23 +173,27 @@ def sweep(
         progress.update(task, completed=done - state["first"])
 
     try:
-        with progress:
+        try:
             summary = run_sweep(plan, out, workers=workers, scheduler=scheduler, episode_fn=episode_fn,
                                 character=character, progress=on_progress, episode_timeout_s=episode_timeout)
+        finally:
+            progress.stop()
     except KeyboardInterrupt:
         err_console.print(f"interrupted: finished episodes are stored in {out}; rerun the same command to resume",
                           highlight=False, soft_wrap=True)
         raise typer.Exit(130)
     except (SweepError, FileNotFoundError) as e:
         fail(str(e))
+    except OSError as e:  # a results directory that became unwritable during the run
+        fail(f"{e.filename or out}: {e.strerror or e}; finished episodes are stored in {out}")
 
     if json_out:
         sys.stdout.write(json.dumps(summary.to_json(), indent=2, allow_nan=True) + "\n")
     out_console.print(_summary_table(summary))
     for w in summary.warnings:
-        err_console.print(f"[yellow]warning:[/] {w}", highlight=False, soft_wrap=True)
+        _warn(w)
     for eid, msg in summary.errors[:5]:
-        err_console.print(f"[yellow]episode {eid}[/]: {msg}", highlight=False, soft_wrap=True)
+        _warn(f"episode {eid}: {msg}")
     if len(summary.errors) > 5:
         err_console.print(f"... and {len(summary.errors) - 5} more (see {out}/errors.json)")
     if not json_out:

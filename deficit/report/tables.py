@@ -11,7 +11,9 @@ Definitions used throughout:
   run of succeeding levels from the strongest down; the *first failing level* is the level right
   below that run (NaN when every level tested succeeded). While a sweep runs, a level whose
   missing seeds could still change its outcome stops the walk; a row with any level missing
-  episodes is marked incomplete.
+  episodes is marked incomplete. Episodes that ended in `error:*` (they raised, their worker
+  died, they timed out) have no outcome: they count as missing, never as failures (the rule is
+  `deficit.results.tolerance_walk`, the one the sweep's tolerance.csv uses).
 - *Compensation* of a muscle at a level: its mean activation in the weakened episode minus its mean
   activation in the level-1.0 episode of the same motion and seed, both averaged over the time
   both episodes were alive (a fall shortens an episode; comparing over the common window keeps
@@ -26,9 +28,8 @@ from functools import lru_cache
 import numpy as np
 import pandas as pd
 
+from ..results import SUCCESS_RULES, is_error_reason, level_verdict, tolerance_walk
 from .results import KEY, LEVEL_DECIMALS, Results, split_muscles
-
-SUCCESS_RULES = ("majority", "all", "any")
 
 
 def level_key(level: float) -> str:
@@ -44,22 +45,15 @@ def level_label(level: float) -> str:
 
 def _level_verdict(n_success: int, n_done: int, n_planned: int, rule: str) -> bool | None:
     """True/False once the level's outcome is decided under `rule`, None while unfinished seeds
-    could still change it."""
-    n_planned = max(n_planned, n_done)
-    best, worst = n_success + (n_planned - n_done), n_success  # remaining seeds all pass / fail
-    if rule == "all":
-        ok = lambda k: k == n_planned  # noqa: E731
-    elif rule == "majority":
-        ok = lambda k: 2 * k > n_planned  # noqa: E731
-    elif rule == "any":
-        ok = lambda k: k > 0  # noqa: E731
-    else:
-        raise ValueError(f"unknown success rule {rule!r}; use one of {SUCCESS_RULES}")
-    if ok(worst):
-        return True
-    if not ok(best):
-        return False
-    return None
+    could still change it (deficit.results.level_verdict)."""
+    return level_verdict(n_success, n_done, n_planned, rule)
+
+
+def outcome_episodes(episodes: pd.DataFrame) -> pd.DataFrame:
+    """The episodes that have an outcome: without those that ended in `error:*`."""
+    if "fall_reason" not in episodes.columns or episodes.empty:
+        return episodes
+    return episodes[~episodes["fall_reason"].map(is_error_reason).astype(bool)]
 
 
 def compute_tolerance(
@@ -81,13 +75,19 @@ def compute_tolerance(
     ep["level"] = ep["level"].astype(float).round(LEVEL_DECIMALS)
     if levels is None:
         levels = sorted(ep["level"].unique(), reverse=True)
+    seeds_seen = ep.groupby(KEY)["seed"].nunique().to_dict() if len(ep) else {}
+    ep = outcome_episodes(ep)  # errored episodes: not run to an outcome, so missing
+    for key in seeds_seen:  # an experiment whose episodes all errored still gets its (incomplete) row
+        if not ((ep["motion"] == key[0]) & (ep["target"] == key[1]) & (ep["side"] == key[2])).any():
+            ep = pd.concat([ep, pd.DataFrame([dict(zip(KEY, key), level=math.nan, seed=-1, success=False,
+                                                   survived_frames=math.nan)])], ignore_index=True)
     rows = []
     for key, grp in ep.groupby(KEY, sort=True):
         row = dict(zip(KEY, key))
         expected = expected_seeds.get(key[0]) if isinstance(expected_seeds, dict) else expected_seeds
-        row["seeds"] = max(int(grp["seed"].nunique()), expected or 0)
-        tolerated, failing, incomplete = math.nan, math.nan, False
-        run_open = True
+        row["seeds"] = max(int(seeds_seen.get(key, 0)), expected or 0)
+        incomplete = False
+        per_level = []
         for level in levels:
             at = grp[grp["level"] == level]
             n, k = len(at), int(at["success"].astype(bool).sum())
@@ -96,15 +96,9 @@ def compute_tolerance(
             row[f"n_{level_key(level)}"] = n
             if n < row["seeds"]:
                 incomplete = True
-            if not run_open:
-                continue
-            verdict = _level_verdict(k, n, row["seeds"], rule) if n else None
-            if verdict is True:
-                tolerated = level
-            elif verdict is False:
-                failing, run_open = level, False
-            else:  # not run yet, or unfinished seeds could still change it
-                run_open = False
+            per_level.append((level, k, n, row["seeds"] if n else max(row["seeds"], 1)))
+        # not run yet, or unfinished seeds could still change it: the walk stops there
+        tolerated, failing = tolerance_walk(per_level, rule)
         row["tolerated_level"] = tolerated
         row["first_failing_level"] = failing
         row["incomplete"] = incomplete
@@ -211,9 +205,10 @@ def level_summary(episodes: pd.DataFrame) -> pd.DataFrame:
     """Per (motion, target, side, level): episodes, success fraction, survival and cost statistics.
 
     survival_frac = survived_frames / clip_frames; effort_rate = effort / sim_time_s (a^2 per
-    simulated second, so short, failed episodes are not counted as cheap).
+    simulated second, so short, failed episodes are not counted as cheap). Episodes that ended in
+    `error:*` have no outcome and are left out (failure_table still lists them).
     """
-    ep = episodes.copy()
+    ep = outcome_episodes(episodes).copy()
     ep["survival_frac"] = ep["survived_frames"] / ep["clip_frames"].where(ep["clip_frames"] > 0)
     sim = pd.to_numeric(ep["sim_time_s"], errors="coerce")
     ep["effort_rate"] = pd.to_numeric(ep["effort"], errors="coerce") / sim.where(sim > 0)
@@ -260,6 +255,7 @@ def baseline_failures(episodes: pd.DataFrame) -> list[str]:
     motion fails without any deficit, so its tolerated level measures the controller, not the
     weakness (e.g. the Lee 2019 walk over a 20 s episode)."""
     out = []
+    episodes = outcome_episodes(episodes)  # an error is no outcome: it does not fail the baseline
     full = episodes[np.isclose(episodes["level"], 1.0)]
     for key, grp in full.groupby(KEY):
         ok = int(grp["success"].astype(bool).sum())
