@@ -148,7 +148,7 @@ def build_policy(config: EpisodeConfig, character):
     """(trajectory layer, coordinator, clip fps, loop, cycle_s, default duration) for the episode."""
     from .control.policy import load_policy
 
-    return load_policy(config.policy, config.motion, character, config.options)
+    return load_policy(config.policy, config.motion, character, config.options, duration_s=config.duration_s)
 
 
 def run_episode(config: EpisodeConfig, *, traces: bool = True, frame_callback=None) -> EpisodeResult:

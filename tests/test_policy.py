@@ -227,3 +227,25 @@ def test_sweep_cli_runs_a_mass_clip_name(tmp_path):
     assert "neither a built-in motion" not in r.output
     summary = json.loads(r.output[r.output.index("{"):])
     assert summary["complete"] and summary["errored"] == 0 and summary["tolerance"][0]["motion"] == "kick"
+
+
+def test_an_episode_prepares_only_the_part_of_a_long_clip_it_reads(character, tmp_path, monkeypatch):
+    # a user copy of the (non-looping) balance clip: a 1 s episode with a 0 s tail retargets the first
+    # 1 s + the loader's 1 s pad, while phase and default duration still see the whole clip
+    import deficit.control.policy as policy_mod
+    from deficit.control.policy import load_policy
+    from deficit.motion.clips import builtin_path
+
+    clip = tmp_path / "my_balance.bvh"
+    shutil.copy(builtin_path("balance"), clip)
+    whole = load_policy(None, str(clip), character)
+    assert not whole.loop
+    monkeypatch.setattr(policy_mod, "REFERENCE_TAIL_S", 0.0)
+    short = load_policy(None, str(clip), character, duration_s=1.0)
+    ref_whole, ref_short = whole.layer.reference, short.layer.reference
+    assert ref_short.num_frames == int(np.ceil(2.0 * ref_short.fps)) + 1 < ref_whole.num_frames
+    assert short.clip_duration_s == whole.clip_duration_s == ref_whole.duration_s
+    n = ref_short.num_frames
+    np.testing.assert_array_equal(ref_short.root_pos, ref_whole.root_pos[:n])
+    for k, v in ref_whole.joint_q.items():
+        np.testing.assert_array_equal(ref_short.joint_q[k], v[:n])

@@ -123,18 +123,26 @@ def builtin_motion(motion: str, character: Character | None = None) -> str | Non
     return None
 
 
-def load_reference(motion: str, character: Character | None = None):
-    """The clip as a ReferenceTrajectory on the character's own joints."""
+# An episode of T s retargets only the first T + REFERENCE_TAIL_S s of a longer non-looping clip
+# (a 50 MB CMU-like clip: 42 s -> 6 s for a 1 s episode). The tail keeps the reference's
+# smoothing filters' end effects far from the simulated part.
+REFERENCE_TAIL_S = 10.0
+
+
+def load_reference(motion: str, character: Character | None = None, duration_s: float | None = None):
+    """The clip as a ReferenceTrajectory on the character's own joints; with `duration_s` (the
+    episode's length), only the part an episode of that length reads (humanoid clips)."""
     if imported_model(character) is not None:
         from ..motion.mass_clips import load_mass_motion
 
         return load_mass_motion(character.source, motion)
     from ..motion.clips import load_motion
 
-    return load_motion(motion)
+    return load_motion(motion, max_duration_s=None if duration_s is None else float(duration_s) + REFERENCE_TAIL_S)
 
 
-def make_layer(kind: str, motion: str, config: dict, character: Character | None = None):
+def make_layer(kind: str, motion: str, config: dict, character: Character | None = None,
+               duration_s: float | None = None):
     if kind == "deepmimic_walk":
         if imported_model(character) is not None:
             raise PolicyError(f"the DeepMimic walk layer drives only the built-in humanoid, not {character.name!r}")
@@ -147,7 +155,7 @@ def make_layer(kind: str, motion: str, config: dict, character: Character | None
 
         cls = TrackingLayer if kind == "tracking" else WholeBodyLayer
         mass = imported_model(character) is not None
-        return cls(load_reference(motion, character), character=character if mass else None, **config)
+        return cls(load_reference(motion, character, duration_s), character=character if mass else None, **config)
     raise PolicyError(f"unknown trajectory layer kind {kind!r} (expected deepmimic_walk, tracking or whole_body)")
 
 
@@ -169,7 +177,7 @@ LAYER_KINDS = ("deepmimic_walk", "tracking", "whole_body")
 
 
 def default_policy(motion: str, character: Character, coordinator: str | None = None,
-                   layer: str | None = None) -> Policy:
+                   layer: str | None = None, duration_s: float | None = None) -> Policy:
     """The built-in policy of a motion: the DeepMimic walk layer for the humanoid's walk, the tracking
     layer for every other clip (and every clip of an imported MASS model); `layer` picks another kind
     (e.g. "whole_body", the inverse-dynamics walking layer: longer MASS walks torque-only, shorter
@@ -183,7 +191,7 @@ def default_policy(motion: str, character: Character, coordinator: str | None = 
     # walk: mass matrix and bias forces of the stable PD every 2nd step (120 Hz): measured torque-only
     # 10/10 seeds walk 20 s, straighter paths than every step, ~15% faster
     cfg = {"mass_matrix_every": 2, "bias_every": 2} if kind == "deepmimic_walk" else {}
-    layer = make_layer(kind, motion, cfg, character)
+    layer = make_layer(kind, motion, cfg, character, duration_s)
     coord_kind = coordinator or "static_optimization"
     coord = make_coordinator(coord_kind, character, {})
     return _assemble(layer, coord, mid, sha256_file(src), {"trajectory_layer": {"kind": kind, "config": cfg}})
@@ -195,9 +203,10 @@ def _assemble(layer, coord, mid, clip_sha, meta) -> Policy:
     # pose repeating the first with the root travelling), never the clip's name
     loop = bool(getattr(ref, "loop", False))
     # cycle_s: one gait cycle for clips repeated at load time (MASS walk), else the clip
+    # a reference cut to the episode's window keeps the whole clip's duration (phase, default length)
+    clip_s = float(getattr(ref, "clip_duration_s", None) or ref.duration_s)
     return Policy(layer=layer, coordinator=coord, motion_id=mid, clip_sha256=clip_sha, loop=loop,
-                  cycle_s=float(getattr(ref, "cycle_s", ref.duration_s)), clip_duration_s=float(ref.duration_s),
-                  meta=meta)
+                  cycle_s=float(getattr(ref, "cycle_s", clip_s)), clip_duration_s=clip_s, meta=meta)
 
 
 def save_policy(path: str | Path, policy: Policy, character: Character, training: dict | None = None,
@@ -395,15 +404,17 @@ def builtin_policy_file(motion: str, character: Character | None = None) -> Path
     return None
 
 
-def load_policy(path: str | None, motion: str, character: Character, options: dict | None = None) -> Policy:
-    """The policy for an episode: `path`, else the motion's shipped checkpoint, else the default."""
+def load_policy(path: str | None, motion: str, character: Character, options: dict | None = None,
+                duration_s: float | None = None) -> Policy:
+    """The policy for an episode: `path`, else the motion's shipped checkpoint, else the default.
+    `duration_s`: the episode's length, if known (only that part of a long clip is prepared)."""
     options = options or {}
     if path is None and options.get("layer"):
-        return default_policy(motion, character, options.get("coordinator"), options.get("layer"))
+        return default_policy(motion, character, options.get("coordinator"), options.get("layer"), duration_s)
     if path is None:
         cand = builtin_policy_file(motion, character)
         if cand is None:
-            return default_policy(motion, character, options.get("coordinator"), options.get("layer"))
+            return default_policy(motion, character, options.get("coordinator"), options.get("layer"), duration_s)
         path = str(cand)
     ck = read_checkpoint(path)
     chc = ck["character"]
@@ -416,7 +427,7 @@ def load_policy(path: str | None, motion: str, character: Character, options: di
         raise PolicyError(f"{path}: made for clip {ck['motion']['id']!r} (sha256 {ck['motion']['clip_sha256'][:12]}), "
                           f"not {motion!r} (sha256 {clip_sha[:12]})")
     tl = ck["trajectory_layer"]
-    layer = make_layer(tl["kind"], motion, tl.get("config", {}), character)
+    layer = make_layer(tl["kind"], motion, tl.get("config", {}), character, duration_s)
     co = ck["coordinator"]
     kind = options.get("coordinator") or co["kind"]
     if kind != co["kind"] and kind in ck.get("alternates", {}):
