@@ -926,13 +926,12 @@ def row_problem(rec: Mapping[str, Any], cfg: EpisodeConfig, trace_path: Path | N
     return None
 
 
-def _set_aside(out: Path, eid: str, reason: str, rec: Mapping[str, Any] | None, part: Path | None) -> dict[str, Any]:
+def _set_aside(out: Path, eid: str, reason: str, rec: Mapping[str, Any] | None, part: Path | None,
+               move_trace: bool = True) -> dict[str, Any]:
     """Set a rejected episode aside in rejected/: its part file is moved there (a consolidated
-    row is written there as JSON), its trace, if any, is linked or copied there (the original
-    stays until the rerun replaces it), and the reason is appended to rejected/rejected.json.
-    Nothing is deleted."""
-    import shutil
-
+    row is written there as JSON), with `move_trace` its trace too (not when another stored row of
+    the episode is valid: the trace is that row's), and the reason is appended to
+    rejected/rejected.json. Nothing is deleted."""
     rej = out / REJECTED_DIR
     rej.mkdir(exist_ok=True)
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S%fZ")
@@ -944,12 +943,9 @@ def _set_aside(out: Path, eid: str, reason: str, rec: Mapping[str, Any] | None, 
         atomic_write_json(dest, dict(rec or {}))
     files.append(dest.name)
     trace = out / TRACES_DIR / f"{eid}.parquet"
-    if trace.is_file():
+    if move_trace and trace.is_file():
         tdest = rej / f"{eid}.{stamp}.parquet"
-        try:
-            os.link(trace, tdest)
-        except OSError:
-            shutil.copy2(trace, tdest)
+        os.replace(trace, tdest)
         files.append(tdest.name)
     entry = {"episode_id": eid, "reason": reason, "time": _now(),
              "from": "parts" if part is not None else "episodes.parquet", "files": files}
@@ -974,6 +970,7 @@ def verified_rows(out: Path, configs: Sequence[EpisodeConfig], *, traces_expecte
     good: dict[str, dict] = {}
     rejected: list[tuple[str, str]] = []
     parts_dir = out / PARTS_DIR
+    unreadable: set[str] = set()
     if parts_dir.is_dir():
         for p in sorted(parts_dir.iterdir()):
             if p.suffix != ".json" or p.name.startswith("."):
@@ -988,11 +985,13 @@ def verified_rows(out: Path, configs: Sequence[EpisodeConfig], *, traces_expecte
             else:
                 continue
             rejected.append((p.stem, why))
-            if set_aside:
-                _set_aside(out, p.stem, why, None, p)
+            unreadable.add(p.stem)
+            if set_aside:  # a planned episode's trace is judged with its other stored row, below
+                _set_aside(out, p.stem, why, None, p, move_trace=p.stem not in by_id)
     pdir = out / PARTS_DIR
     for eid, cfg in by_id.items():
         trace = out / TRACES_DIR / f"{eid}.parquet"
+        bad = []
         for rec, part in ((parts.get(eid), pdir / f"{eid}.json"), (consolidated.get(eid), None)):
             if rec is None:
                 continue
@@ -1004,9 +1003,13 @@ def verified_rows(out: Path, configs: Sequence[EpisodeConfig], *, traces_expecte
                     rec["trace_sha256"] = sha256_file(trace) if trace.is_file() else ""
                 good[eid] = rec
                 break
+            bad.append((why, rec, part))
+        for i, (why, rec, part) in enumerate(bad):
             rejected.append((eid, why))
-            if set_aside:
-                _set_aside(out, eid, why, rec, part)
+            if set_aside:  # the trace goes with the last stored row when none is valid (no stale trace left)
+                _set_aside(out, eid, why, rec, part, move_trace=eid not in good and i == len(bad) - 1)
+        if set_aside and not bad and eid not in good and eid in unreadable and trace.is_file():
+            _set_aside(out, eid, "the trace of the unreadable part above", {}, None)
     return good, rejected
 
 

@@ -720,9 +720,11 @@ def test_invalid_parts_and_traces_are_set_aside_and_rerun(tmp_path):
     assert {e["episode_id"] for e in index} == set(reasons)
     names = {p.name for p in rej.iterdir()}
     for e in index:
-        assert e["reason"] == reasons[e["episode_id"]] and set(e["files"]) <= names
+        assert e["reason"] in (reasons[e["episode_id"]], "the trace of the unreadable part above")
+        assert set(e["files"]) <= names
     assert json.loads(next(rej.glob(f"{done[0]}.*.json")).read_text())["level"] == 7.5
     assert len(next(rej.glob(f"{done[7]}.*.parquet")).read_bytes()) == len(data) // 2  # the truncated trace kept
+    assert len(list(rej.glob(f"{done[4]}.*.parquet"))) == 1  # the trace of a part that names another id
     pd.testing.assert_frame_equal(numbers(s.episodes), numbers(reference(exp)))
     # every stored trace is the one its row names
     from deficit.results import sha256_file
@@ -739,6 +741,8 @@ def test_invalid_parts_and_traces_are_set_aside_and_rerun(tmp_path):
     assert set(dict(t.rejected)) == set(reasons)
     assert set(ran) == set(exp_ids(exp)) - set(done) | set(done[6:9]), ran
     pd.testing.assert_frame_equal(numbers(t.episodes), numbers(reference(exp)))
+    for eid, sha in zip(t.episodes.episode_id, t.episodes.trace_sha256):
+        assert sha256_file(tmp_path / "with_table" / "traces" / f"{eid}.parquet") == sha
 
 
 def exp_ids(exp):
