@@ -1,8 +1,8 @@
 """An episode from a user's BVH file, given by its path (issue 13: no test ran one).
 
-The file is made here with deficit's own writer: the built-in balance clip resampled to 30 fps
-(so its content is not the built-in file's), under a directory and a name of the user's own
-(spaces included). It runs through the Python API and through `deficit run`.
+The file is made here with deficit's own writer: the built-in balance clip resampled to 30 fps and
+cut to 4 s (so neither its content nor its length is the built-in file's), under a directory and a
+name of the user's own (spaces included). It runs through the Python API and through `deficit run`.
 """
 import json
 from pathlib import Path
