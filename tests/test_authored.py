@@ -6,8 +6,6 @@ from deficit.control.kinematics import Kinematics, quat_to_rotvec
 from deficit.model.humanoid import humanoid_spec
 from deficit.motion.authored import SOLE_POINT, balance_clip, jumping_jack_clip
 
-SOLE_HALF = np.array([0.0885, 0.045])
-
 
 def _kin_path(traj):
     kin = Kinematics(humanoid_spec())
@@ -53,10 +51,11 @@ def test_balance_phases_and_hold(balance):
     a, b = runs[0]
     # starts and ends on both feet
     assert tr.contacts[0].all() and tr.contacts[-1].all()
-    # left knee flexed about 90 degrees, left foot clearly raised, for at least 3 s
+    # left knee flexed about 90 degrees, left foot clearly raised, at least for the clip's hold
+    # (balance_clip's hold_s = 3.5 s; measured 4.12 s with the end of the lift and the start of the lowering)
     knee = np.degrees(-tr.joint_q["left_knee"])
     held = (knee > 80) & (knee < 100) & (soles[:, 1, 1] > 0.10)
-    assert held.sum() / tr.fps >= 3.0
+    assert held.sum() / tr.fps >= 3.5
     # left hip flexed (rotation about +Z) during the hold
     hip = quat_to_rotvec(tr.joint_q["left_hip"][held])
     assert np.all(hip[:, 2] > np.radians(20))
@@ -66,12 +65,14 @@ def test_balance_com_over_right_foot(balance):
     tr, com, soles = balance
     single = tr.contacts[:, 0] & ~tr.contacts[:, 1]
     rel = com[single][:, [0, 2]] - soles[single, 0][:, [0, 2]]
-    assert np.all(np.abs(rel) < SOLE_HALF * 0.5), np.abs(rel).max(0)
-    # supporting feet stay planted on the ground
+    # the clip is made by IK with the COM over the sole's middle: measured 1.2e-5 m (bound 1 mm, the
+    # sole is 177 x 90 mm)
+    assert np.all(np.abs(rel) < 1e-3), np.abs(rel).max(0)
+    # supporting feet stay planted on the ground: measured 0.13 mm high, 0.012 mm of sliding
     for s in range(2):
         c = tr.contacts[:, s]
-        assert np.all(np.abs(soles[c, s, 1]) < 0.003)
-        assert np.ptp(soles[c, s, 0]) < 0.005 and np.ptp(soles[c, s, 2]) < 0.005
+        assert np.all(np.abs(soles[c, s, 1]) < 5e-4)
+        assert np.ptp(soles[c, s, 0]) < 1e-4 and np.ptp(soles[c, s, 2]) < 1e-4
     # and the COM shifts: it is between the feet at the start
     assert abs(com[0, 2]) < 0.01
 
@@ -85,24 +86,24 @@ def test_jumping_jack_reps_shoulders_hips_flight(jack):
     flights = _runs(~tr.contacts.any(axis=1))
     assert len(flights) >= 6  # apart and together hops
     for a, b in flights:
-        dur = (b - a + 1) / tr.fps  # contact frames bracket the flight
-        assert 0.08 <= dur <= 0.22, dur
-        # ballistic: COM vertical acceleration about -g in flight
+        dur = (b - a + 1) / tr.fps  # contact frames bracket the flight: authored flight_s + up to 2 frames
+        assert tr.flight_s <= dur <= tr.flight_s + 2 / tr.fps + 1e-9, (dur, tr.flight_s)
+        # ballistic: the COM falls at exactly g in flight (authored as a parabola; measured 3e-12)
         if b - a >= 4:
             acc = np.diff(com[a:b, 1], 2) * tr.fps ** 2
-            assert np.allclose(acc, -9.81, atol=1.5)
-        # feet clearly leave the ground (legs tuck in flight)
-        assert soles[(a + b) // 2, :, 1].min() > 0.02
+            assert np.allclose(acc, -9.81, atol=1e-6)
+        # feet clearly leave the ground (legs tuck in flight): measured 0.089-0.095 m at mid-flight
+        assert soles[(a + b) // 2, :, 1].min() > 0.06
     # hips abduct 15-20 degrees with the feet apart
     hip = np.degrees(np.abs(quat_to_rotvec(tr.joint_q["right_hip"])[:, 0]))
     width = soles[:, 0, 2] - soles[:, 1, 2]
     apart = tr.contacts.all(axis=1) & (width > 0.5)
     assert apart.any()
     assert 13.0 <= np.median(hip[apart]) <= 21.0
-    # knees flex on landing
+    # knees flex on landing (measured 67-68 degrees within 0.3 s)
     for a, b in flights:
         after = slice(b, min(b + int(0.3 * tr.fps), tr.num_frames))
-        assert np.degrees(-tr.joint_q["right_knee"][after]).max() > 45
+        assert np.degrees(-tr.joint_q["right_knee"][after]).max() > 60
 
 
 def test_bvh_round_trip(tmp_path, balance):

@@ -44,7 +44,7 @@ def test_walk_clip_loads():
     assert t.num_frames == 39 and t.loop
     assert t.fps == pytest.approx(1 / 0.033332)
     np.testing.assert_allclose(t.cycle_offset_m, np.array(raw[-1][1:4]) - np.array(raw[0][1:4]))
-    assert t.cycle_offset_m[0] == pytest.approx(1.23859)
+    assert t.cycle_offset_m[0] == pytest.approx(1.23859)  # the file's last minus first root x, m (one cycle)
     # file stores w first: frame 0 root (w, x, y, z) -> our (x, y, z, w)
     w, x, y, z = raw[0][4:8]
     np.testing.assert_allclose(t.root_quat[0], np.array([x, y, z, w]) / np.linalg.norm([x, y, z, w]), atol=1e-9)
@@ -179,15 +179,18 @@ class _Zero:
 
 def test_zero_torque_falls():
     r = run_torque_only(_Zero(), 3.0, seed=0)
-    assert r["fell"] and r["survived_s"] < 1.5
+    # a dropped body: a knee is on the ground after 0.29 s (measured)
+    assert r["fell"] and r["survived_s"] < 0.5, (r["survived_s"], r["fall_reason"])
 
 
 def test_short_walk(layer):
     r = run_torque_only(layer, 3.0, seed=0)
     assert not r["fell"], r["fall_reason"]
     assert r["survived_s"] == pytest.approx(3.0)
-    assert r["displacement_m"] > 1.0 and r["distance_m"] > 1.0
-    assert r["peak_torque_per_joint"]["right_hip"] > 20
+    # measured 2.38 m in 3 s (0.79 m/s)
+    assert r["displacement_m"] > 1.8 and r["distance_m"] > 1.8
+    # DESIGN: its stable-PD torques peak at hip ~200 N·m (measured 155 right, 200 = its force limit, left)
+    assert min(r["peak_torque_per_joint"]["right_hip"], r["peak_torque_per_joint"]["left_hip"]) > 100
 
 
 def test_random_phase_reset(world):

@@ -5,7 +5,7 @@ import pytest
 from pybullet_utils.bullet_client import BulletClient
 
 from deficit.control.kinematics import Kinematics, inertia_from_pybullet, quat_to_mat, state_velocity
-from deficit.control.tracking import REALISTIC_LIMITS, TrackingLayer, run_torque_only, torque_limit_vector
+from deficit.control.tracking import REALISTIC_LIMITS, SOLE_POINT, TrackingLayer, run_torque_only, torque_limit_vector
 from deficit.model.humanoid import humanoid_spec, load_humanoid, make_world
 from deficit.model.state import StateIO
 from deficit.motion.authored import balance_clip, jumping_jack_clip
@@ -85,15 +85,16 @@ def test_balance_single_leg_torque_only(balance):
     r = run_torque_only(TrackingLayer(balance), seed=1, hold_s=0.0, duration_s=4.6)
     assert r["survived"] and r["achieved"], r["fall_reason"]
     assert r["t_end_s"] >= 4.59
-    assert r["mean_ee_dev_m"] < 0.1
+    assert r["mean_ee_dev_m"] < 0.02  # measured 0.0045 m
     assert r["flights"] == []
 
 
 def test_zero_torque_collapses(balance):
     """The same runner reports a fall when the layer's torques are not applied (tests can fail)."""
     r = run_torque_only(TrackingLayer(balance), seed=1, hold_s=0.0, duration_s=2.0, torque_scale=0.0)
-    assert not r["survived"]
-    assert r["t_end_s"] < 1.5
+    assert not r["survived"] and r["fall_reason"].startswith("pelvis low"), r["fall_reason"]
+    # as fast as a dropped body: free fall from the clip's 0.87 m pelvis to 0.5 m takes 0.275 s (measured 0.30 s)
+    assert 0.27 < r["t_end_s"] < 0.4, r["t_end_s"]
 
 
 def test_reference_pose_and_reset(world, balance):
@@ -112,7 +113,6 @@ def test_tilted_supporting_foot_still_counts_as_stance(world, balance):
     ground) stays in stance: treating it as airborne switched the balance off on the ground
     (through the muscles this made jumping-jack seeds 3 and 7 fall late in the clip)."""
     from deficit.control.kinematics import quat_mul, rotvec_to_quat
-    from deficit.control.tracking import SOLE_POINT
 
     p, body, spec, io = world
     names = [j.name for j in spec.actuated_joints]
@@ -156,11 +156,18 @@ def test_jumping_jack_rep_hops_leave_ground_and_land_upright(jack):
     hops = [f for f in r["flights"] if f[2] >= 0.05]
     assert len(hops) == 2, r["flights"]
     state = r["frames"][t_chk]
-    assert _tilt_deg(state.base_quat) < 8.0
+    assert _tilt_deg(state.base_quat) < 3.0  # measured 0.5 degrees
+    # against the clip's own pose at that time: feet together 0.170 m apart, COM over the soles' middle
+    # (SOLE_POINT: 0.045 m ahead of the ankles); measured 0.154 m and 0.069 m
+    i = int(round(t_chk * jack.fps))
+    R = layer.kin.fk(jack.root_pos[i], jack.root_quat[i], {n: jack.joint_q[n][i] for n in jack.joint_q})
     F = layer.kin.fk_state(state)
-    ra, la = F.pos[layer.kin.body_index["right_ankle"]], F.pos[layer.kin.body_index["left_ankle"]]
-    assert ra[2] - la[2] < 0.25  # feet back together
-    assert abs(F.com_total[0] - 0.5 * (ra[0] + la[0]) - 0.045) < 0.04  # COM over the middle of the feet
+    ankles = [layer.kin.body_index[f"{s}_ankle"] for s in ("right", "left")]
+    width, width_clip = (X.pos[ankles[0], 2] - X.pos[ankles[1], 2] for X in (F, R))
+    com, com_clip = (X.com_total[0] - 0.5 * (X.pos[ankles[0], 0] + X.pos[ankles[1], 0]) for X in (F, R))
+    assert abs(com_clip - SOLE_POINT[0]) < 1e-3 and abs(width_clip - 0.17) < 0.01
+    assert abs(width - width_clip) < 0.03, (width, width_clip)  # feet back together
+    assert abs(com - com_clip) < 0.04, (com, com_clip)  # COM over the middle of the feet
 
 
 @pytest.mark.slow
