@@ -315,7 +315,8 @@ def test_zero_strength_episode_moves_exactly_like_a_ragdoll(character, monkeypat
     cfg = EpisodeConfig(motion="balance", seed=0, duration_s=3.0, strength={m: 0.0 for m in character.muscle_names})
     r = sim_module.run_episode(cfg, traces=False, frame_callback=lambda sim, t, a: frames.append(
         (sim.steps, _full_state(sim.p, sim.body, sim.io.indices))))
-    assert not r.survived and r.fall_time_s < 1.5, (r.fall_reason, r.fall_time_s)
+    # falls like a dropped body: pelvis below 0.55 m at 0.30 s (free fall from 0.87 m: 0.255 s)
+    assert not r.survived and r.fall_reason == "pelvis_low" and r.fall_time_s < 0.4, (r.fall_reason, r.fall_time_s)
     assert not rec.bad
     (sim,) = rec.sims
     assert len(frames) >= 5
