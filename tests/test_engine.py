@@ -76,20 +76,6 @@ def _full_state(p, body, joints) -> np.ndarray:
     return np.concatenate([np.ravel(x) for x in parts])
 
 
-def _set_full_state(p, body, joints, x: np.ndarray, spec) -> None:
-    pos, quat, lin, ang = x[0:3], x[3:7], x[7:10], x[10:13]
-    k, qs, qds = 13, [], []
-    for j in spec.actuated_joints:
-        n = 4 if j.kind == "spherical" else 1
-        m = 3 if j.kind == "spherical" else 1
-        qs.append(list(x[k:k + n]))
-        qds.append(list(x[k + n:k + n + m]))
-        k += n + m
-    p.resetBasePositionAndOrientation(body, list(pos), list(quat))
-    p.resetBaseVelocity(body, list(lin), list(ang))
-    p.resetJointStatesMultiDof(body, joints, qs, qds)
-
-
 def _momentum(p, body, info):
     """Linear momentum P and angular momentum L about the centre of mass of all bodies, from PyBullet's
     centre-of-mass states; and Σ m|v|, Σ |L_i| (the size of the motion, for relative errors)."""
@@ -265,7 +251,7 @@ class _Recorder:
             if sim.steps == 0 and not self.ref_tau:
                 sim.reference.set_strength(sim.muscles.strength)
                 sim.reference.reset()
-                sim.initial_state = _full_state(sim.p, sim.body, sim.io.indices)
+                sim.initial_state = sim.io.read()
                 sim.world = _world_params(sim)
             frames = sim.link_frames()  # the state the torques act on
             tau, _ = sim.reference.step(*frames, sim.activation.a.copy(), sim.timestep_s)
@@ -322,7 +308,9 @@ def test_zero_strength_episode_moves_exactly_like_a_ragdoll(character, monkeypat
     assert len(frames) >= 5
     rp, rbody = _ragdoll(sim.world)  # the world as it was when the first torques were applied
     try:
-        _set_full_state(rp, rbody, sim.io.indices, sim.initial_state, character.spec)
+        s0 = sim.initial_state
+        StateIO(rp, rbody, character.spec).reset(s0.base_pos, s0.base_quat, s0.joint_q, s0.base_lin_vel,
+                                                 s0.base_ang_vel, s0.joint_qd)
         done = 0
         for steps, state in frames:
             while done < steps:
