@@ -753,7 +753,7 @@ def preflight(plan: SweepPlan, character=None) -> None:
             continue
         seen.add(key)
         try:
-            load_policy(c.policy, c.motion, character, dict(c.options))
+            load_policy(c.policy, c.motion, character, dict(c.options), duration_s=c.duration_s)
         except Exception as e:  # noqa: BLE001 (said once here rather than as every episode's error)
             what = f"policy {c.policy}" if c.policy else "its default policy"
             msg = str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e)

@@ -985,7 +985,13 @@ def test_real_one_episode_sweep(tmp_path):
     s = run_sweep(exp, tmp_path / "r", workers=1)
     assert (s.ran, s.failed) == (1, 0), s.errors
     row = s.episodes.iloc[0]
-    assert row.sim_time_s > 0 and row.clip_frames == 15 and 0 <= row.survived_frames <= 15
+    # the stored row is exactly what the episode itself computes (0.5 s of walking at 60%: 15 frames)
+    from deficit.sim import run_episode
+
+    direct = run_episode(expand(exp).configs[0], traces=False)
+    assert row.clip_frames == 15 and row.survived_frames == direct.survived_frames == 15
+    assert row.sim_time_s == pytest.approx(0.5, abs=1 / 240) and row.effort == direct.effort
+    assert row.torque_shortfall == direct.torque_shortfall and bool(row.success) == direct.success
     assert row.muscles == ";".join(ch.resolve("gluteus_medius", "both"))
     assert np.isfinite(row["act_mean__gluteus_medius"]) and np.isfinite(row.effort)
     tr = read_traces(tmp_path / "r" / "traces" / f"{row.episode_id}.parquet")
