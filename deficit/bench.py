@@ -15,7 +15,7 @@ import numpy as np
 
 def _standing_sim(character, muscles: bool):
     from .engine import MuscleSim
-    from .model.kinematics import rest_pose
+    from deficit.skeleton.kinematics import rest_pose
 
     sim = MuscleSim(character)
     sim.reset([0, 0.889, 0], [0, 0, 0, 1], rest_pose(character.spec))

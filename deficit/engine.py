@@ -16,9 +16,9 @@ pybullet = import_pybullet()
 from pybullet_utils.bullet_client import BulletClient  # noqa: E402
 
 from .model import Character
-from .model.humanoid import DEFAULT_SOLVER_ITERATIONS, make_world
-from .model.kinematics import link_frames_from_pybullet
-from .model.state import StateIO
+from deficit.skeleton.humanoid import DEFAULT_SOLVER_ITERATIONS, make_world
+from deficit.skeleton.kinematics import link_frames_from_pybullet
+from deficit.skeleton.state import StateIO
 from .muscles.activation import make_activation
 
 

@@ -117,7 +117,7 @@ def _sides(v: Any) -> list[str]:
 # anything else is refused with the closest valid names, instead of silently running the default.
 def _sim_hz_range() -> tuple[float, float]:
     try:
-        from .model.humanoid import SIM_HZ_RANGE
+        from deficit.skeleton.humanoid import SIM_HZ_RANGE
 
         return tuple(SIM_HZ_RANGE)
     except Exception:  # noqa: BLE001

@@ -19,8 +19,8 @@ import numpy as np
 
 from .engine import MuscleSim
 from .model import load_character
-from .model.humanoid import SIM_HZ_RANGE, STANDING_PELVIS_M
-from .model.kinematics import forward_kinematics, quat_to_matrix
+from deficit.skeleton.humanoid import SIM_HZ_RANGE, STANDING_PELVIS_M
+from deficit.skeleton.kinematics import forward_kinematics, quat_to_matrix
 from .results import EpisodeConfig, EpisodeResult, EpisodeTraces, group_activation_from_traces
 
 RECORD_HZ = 30.0  # traces and survival frames at the clips' frame rate
@@ -55,7 +55,7 @@ class Recorder:
     """Outcome measures against the reference, evaluated at RECORD_HZ."""
 
     def __init__(self, sim: MuscleSim, layer, config: EpisodeConfig, loop: bool, cycle_s: float, character=None):
-        from .control.rig import rig_for
+        from deficit.model.rig import rig_for
 
         self.sim, self.layer, self.cfg = sim, layer, config
         spec = sim.spec

@@ -659,7 +659,7 @@ def _files_hashes(plan: SweepPlan, character) -> dict[str, dict[str, str]]:
         model_files = [str(f) for f in (files.values() if isinstance(files, Mapping) else files)]
     else:
         with contextlib.suppress(Exception):
-            from .model.humanoid import humanoid_urdf_path
+            from deficit.skeleton.humanoid import humanoid_urdf_path
 
             model_files.append(humanoid_urdf_path())
         model_files += sorted(str(p) for p in (pkg / "assets").glob("*.yaml"))

@@ -1,6 +1,6 @@
 import numpy as np
 
-from deficit.model.kinematics import axis_angle_to_quat, forward_kinematics
+from deficit.skeleton.kinematics import axis_angle_to_quat, forward_kinematics
 
 
 def random_pose(spec, rng, scale=0.6):

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from deficit.model import load_character
-from deficit.model.kinematics import rest_pose
+from deficit.skeleton.kinematics import rest_pose
 
 from _helpers import frames
 

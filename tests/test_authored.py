@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from deficit.control.kinematics import Kinematics, quat_to_rotvec
-from deficit.model.humanoid import humanoid_spec
+from deficit.skeleton.dynamics import Kinematics, quat_to_rotvec
+from deficit.skeleton.humanoid import humanoid_spec
 from deficit.motion.authored import SOLE_POINT, balance_clip, jumping_jack_clip
 
 

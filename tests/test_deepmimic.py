@@ -14,8 +14,8 @@ from deficit.control.deepmimic import (
     qmul,
 )
 from deficit.control.validate import run_torque_only
-from deficit.model.humanoid import humanoid_spec, load_humanoid, make_world
-from deficit.model.state import StateIO
+from deficit.skeleton.humanoid import humanoid_spec, load_humanoid, make_world
+from deficit.skeleton.state import StateIO
 from deficit.motion.deepmimic import deepmimic_motion_path, load_deepmimic_motion, trajectory_to_deepmimic
 
 

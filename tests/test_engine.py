@@ -16,9 +16,9 @@ import deficit.engine as engine_module
 import deficit.sim as sim_module
 from deficit._quiet import quiet_c_stdout
 from deficit.engine import MuscleSim
-from deficit.model.humanoid import GLOBAL_SCALING, humanoid_urdf_path
-from deficit.model.kinematics import quat_to_matrix, rest_pose
-from deficit.model.state import StateIO
+from deficit.skeleton.humanoid import GLOBAL_SCALING, humanoid_urdf_path
+from deficit.skeleton.kinematics import quat_to_matrix, rest_pose
+from deficit.skeleton.state import StateIO
 from deficit.results import EpisodeConfig
 
 from _helpers import random_pose

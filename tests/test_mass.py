@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from deficit.model import load_character
-from deficit.model.kinematics import axis_angle_to_quat, forward_kinematics, quat_mul, rest_pose
+from deficit.skeleton.kinematics import axis_angle_to_quat, forward_kinematics, quat_mul, rest_pose
 from deficit.model.mass import MassFormatError, build_mass_model
 
 REPO = Path(__file__).resolve().parents[1]
@@ -407,8 +407,8 @@ def test_pybullet_joint_frames_match_our_kinematics(mass):
     import pybullet
     from pybullet_utils.bullet_client import BulletClient
 
-    from deficit.control.kinematics import Kinematics
-    from deficit.model.state import StateIO
+    from deficit.skeleton.dynamics import Kinematics
+    from deficit.skeleton.state import StateIO
     from deficit.motion.mass_clips import load_mass_motion
 
     ref = load_mass_motion(mass.source, "walk", cover_s=1.0)
@@ -433,8 +433,8 @@ def test_pybullet_joint_frames_match_our_kinematics(mass):
 @needs_ref
 def test_mass_walk_clip(mass):
     """`--motion walk` on the MASS model is its own walk.bvh: a cycle repeated, grounded, flat stance feet."""
-    from deficit.control.kinematics import Kinematics
-    from deficit.control.rig import rig_for
+    from deficit.skeleton.dynamics import Kinematics
+    from deficit.model.rig import rig_for
     from deficit.motion.mass_clips import _sole_points, load_mass_motion
 
     one = load_mass_motion(mass.source, "walk", cover_s=1.0)
@@ -457,7 +457,7 @@ def test_mass_walk_clip(mass):
 
 @needs_ref
 def test_mass_rig_and_fall_bodies(mass):
-    from deficit.control.rig import rig_for
+    from deficit.model.rig import rig_for
 
     rig = rig_for(mass)
     assert rig.foot == {"right": "TalusR", "left": "TalusL"}

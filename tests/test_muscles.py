@@ -2,12 +2,12 @@
 import numpy as np
 import pytest
 
-from deficit.model.kinematics import axis_angle_to_quat, forward_kinematics, quat_mul, rest_pose
+from deficit.skeleton.kinematics import axis_angle_to_quat, forward_kinematics, quat_mul, rest_pose
 from deficit.muscles import force_length_active, force_length_passive, force_velocity
 
 from _helpers import frames, random_pose
 
-# sign conventions of the humanoid (x forward, y up, z right): see deficit/model/humanoid.py
+# sign conventions of the humanoid (x forward, y up, z right): see deficit/skeleton/humanoid.py
 PRIMARY_ACTIONS = [
     # (group, dof for the right side, sign of the torque for that action on the right side, action)
     ("gluteus_medius", "right_hip.x", -1, "hip abduction"),
@@ -247,7 +247,7 @@ def test_moment_arm_magnitudes_in_published_ranges(character, layer, rest_frames
 
 def test_compiled_kernel_matches_numpy_reference(character):
     """The numba fast path gives the same torques, lengths and forces as the numpy reference."""
-    from deficit.model.kinematics import axis_angle_to_quat, forward_kinematics
+    from deficit.skeleton.kinematics import axis_angle_to_quat, forward_kinematics
 
     ref, fast = character.muscle_layer(), character.muscle_layer()
     rng = np.random.default_rng(4)

@@ -211,8 +211,8 @@ def test_humanoid_fk_matches_pybullet():
     import pybullet
     from pybullet_utils.bullet_client import BulletClient
 
-    from deficit.model.humanoid import humanoid_spec, load_humanoid, make_world
-    from deficit.model.state import StateIO
+    from deficit.skeleton.humanoid import humanoid_spec, load_humanoid, make_world
+    from deficit.skeleton.state import StateIO
     from deficit.motion.trajectory import ReferenceTrajectory
 
     rng = np.random.default_rng(0)
@@ -290,7 +290,7 @@ def test_builtin_walk():
 
 
 def _com(traj):
-    from deficit.model.humanoid import humanoid_spec
+    from deficit.skeleton.humanoid import humanoid_spec
 
     spec = humanoid_spec()
     P, R = humanoid_fk(traj)

@@ -4,10 +4,10 @@ import pybullet
 import pytest
 from pybullet_utils.bullet_client import BulletClient
 
-from deficit.control.kinematics import Kinematics, inertia_from_pybullet, quat_to_mat, state_velocity
+from deficit.skeleton.dynamics import Kinematics, inertia_from_pybullet, quat_to_mat, state_velocity
 from deficit.control.tracking import REALISTIC_LIMITS, SOLE_POINT, TrackingLayer, run_torque_only, torque_limit_vector
-from deficit.model.humanoid import humanoid_spec, load_humanoid, make_world
-from deficit.model.state import StateIO
+from deficit.skeleton.humanoid import humanoid_spec, load_humanoid, make_world
+from deficit.skeleton.state import StateIO
 from deficit.motion.authored import balance_clip, jumping_jack_clip
 
 
@@ -112,7 +112,7 @@ def test_tilted_supporting_foot_still_counts_as_stance(world, balance):
     """A supporting foot rocked onto its heel (sole centre > contact height, heel corner on the
     ground) stays in stance: treating it as airborne switched the balance off on the ground
     (through the muscles this made jumping-jack seeds 3 and 7 fall late in the clip)."""
-    from deficit.control.kinematics import quat_mul, rotvec_to_quat
+    from deficit.skeleton.dynamics import quat_mul, rotvec_to_quat
 
     p, body, spec, io = world
     names = [j.name for j in spec.actuated_joints]

@@ -34,7 +34,7 @@ def info(model: str = typer.Option("humanoid", "--model", help=MODEL_HELP),
 
     Example: deficit model info --json | jq '.groups.gluteus_medius'
     """
-    from ..model.report import model_info
+    from deficit.model.inspect import model_info
 
     d = model_info(_character(model))
     if json_out:
@@ -61,7 +61,7 @@ def check(model: str = typer.Option("humanoid", "--model", help=MODEL_HELP),
 
     Example: deficit model check --json > check.json
     """
-    from ..model.report import model_check
+    from deficit.model.inspect import model_check
 
     d = model_check(_character(model))
     if json_out:

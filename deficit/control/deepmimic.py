@@ -18,10 +18,10 @@ from itertools import chain
 
 import numpy as np
 
-from ..model.humanoid import humanoid_spec
-from ..model.kinematics import axis_angle_to_quat, quat_to_rotvec, rotvec_to_quat
-from ..model.kinematics import quat_conj as qconj
-from ..model.kinematics import quat_mul as qmul
+from deficit.skeleton.humanoid import humanoid_spec
+from deficit.skeleton.kinematics import axis_angle_to_quat, quat_to_rotvec, rotvec_to_quat
+from deficit.skeleton.kinematics import quat_conj as qconj
+from deficit.skeleton.kinematics import quat_mul as qmul
 from ..motion.deepmimic import deepmimic_motion_path, load_deepmimic_motion
 from ..motion.trajectory import ReferenceTrajectory
 from .tfckpt import TensorBundle

@@ -2,7 +2,7 @@
 
 Desired joint torques, every physics step (240 Hz; a MASS model's own rate), are the sum of
   1. stable PD (Tan et al. 2011) toward the reference pose, on the whole-body mass matrix of the
-     floating base (our own, deficit.control.kinematics; cached for `mass_matrix_every` steps):
+     floating base (our own, deficit.skeleton.dynamics; cached for `mass_matrix_every` steps):
      tau = [M (M + dt Kd)^-1 (Kp (q_ref - q - dt qd) + Kd (qd_ref - qd))]_actuated;
   2. gravity compensation of every joint that is not in a supporting leg (its subtree's weight);
   3. balance through the supporting legs (Coros et al. 2010, "virtual model"): a centre-of-mass
@@ -34,12 +34,12 @@ import time
 
 import numpy as np
 
-from deficit.control.kinematics import (
+from deficit.skeleton.dynamics import (
     GRAVITY, Kinematics, cross3, inertia_from_pybullet, quat_conj, quat_mul, quat_to_mat, quat_to_rotvec,
     rotvec_to_quat, state_velocity,
 )
-from deficit.control.rig import REALISTIC_LIMITS, Rig, humanoid_rig, rig_for  # noqa: F401 (REALISTIC_LIMITS re-exported)
-from deficit.model.humanoid import SOLE_POINT_M, humanoid_spec
+from deficit.model.rig import REALISTIC_LIMITS, Rig, humanoid_rig, rig_for  # noqa: F401 (REALISTIC_LIMITS re-exported)
+from deficit.skeleton.humanoid import SOLE_POINT_M, humanoid_spec
 from deficit.motion.trajectory import ReferenceTrajectory
 
 SIM_HZ = 240.0  # the rate before reset() reads the world's time step
@@ -743,8 +743,8 @@ def run_torque_only(
     import pybullet
     from pybullet_utils.bullet_client import BulletClient
 
-    from deficit.model.humanoid import load_humanoid, make_world
-    from deficit.model.state import StateIO
+    from deficit.skeleton.humanoid import load_humanoid, make_world
+    from deficit.skeleton.state import StateIO
 
     p = BulletClient(pybullet.DIRECT)
     try:

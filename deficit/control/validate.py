@@ -11,8 +11,8 @@ import time
 
 import numpy as np
 
-from ..model.humanoid import FOOT_BODIES, humanoid_spec, load_humanoid, make_world
-from ..model.state import StateIO
+from deficit.skeleton.humanoid import FOOT_BODIES, humanoid_spec, load_humanoid, make_world
+from deficit.skeleton.state import StateIO
 
 # bodies allowed to touch the ground (DeepMimic's walk: fall_contact_bodies = all but the ankles)
 FOOT_LINKS = FOOT_BODIES

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .humanoid import DEFAULT_SIM_HZ, STANDING_PELVIS_M, HumanoidSpec, humanoid_spec, load_humanoid
-from .muscleset import MuscleSetFile, load_muscle_file
+from deficit.skeleton.humanoid import DEFAULT_SIM_HZ, STANDING_PELVIS_M, HumanoidSpec, humanoid_spec, load_humanoid
+from deficit.muscles.muscleset import MuscleSetFile, load_muscle_file
 
 BUILTIN_CHARACTERS = ("humanoid",)
 DEFAULT_BASE_POS = (0.0, STANDING_PELVIS_M, 0.0)  # the humanoid's (DeepMimic's) initial base position
@@ -48,7 +48,7 @@ class Character:
     def model_files(self) -> list[str]:
         """The files that define this character (hashed into sweep manifests)."""
         if self.source is None:
-            from .humanoid import humanoid_urdf_path
+            from deficit.skeleton.humanoid import humanoid_urdf_path
 
             return [humanoid_urdf_path()] + sorted(str(p) for p in asset_path("").glob("*.yaml"))
         m = self.source

@@ -56,8 +56,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .humanoid import DEFAULT_SIM_HZ, LINK_FRICTION, SIM_HZ_RANGE, BodySpec, HumanoidSpec, JointSpec, disable_motors, dof_names_of
-from .muscleset import MuscleDef, MuscleSetFile
+from deficit.skeleton.humanoid import DEFAULT_SIM_HZ, LINK_FRICTION, SIM_HZ_RANGE, BodySpec, HumanoidSpec, JointSpec, disable_motors, dof_names_of
+from deficit.muscles.muscleset import MuscleDef, MuscleSetFile
 
 LBS_RADIUS_M = 0.08  # MASS: intermediate waypoints closer than this to a joint origin are blended
 BASE_MASS_KG = 1e-4  # the floating base carrying the root body (as humanoid.urdf's "base")
@@ -124,8 +124,8 @@ COMPOSITE_GROUPS = {
 }
 
 # primary axes of the thesis groups in deficit's frame: the same DoF names and signs as the humanoid's
-# (deficit/model/report.py), because the import rotates the model and flips the knee axis to +Z
-from .report import PRIMARY_AXES  # noqa: E402  (same DoF names and signs as the humanoid)
+# (deficit/model/inspect.py), because the import rotates the model and flips the knee axis to +Z
+from deficit.model.inspect import PRIMARY_AXES  # noqa: E402  (same DoF names and signs as the humanoid)
 
 
 class MassFormatError(ValueError):
@@ -700,7 +700,7 @@ def load_urdf_character(p, model: MassModel, base_pos=None, base_quat=(0, 0, 0, 
         p.changeDynamics(body, link, lateralFriction=LINK_FRICTION)
     # as MASS: only bodies with contact="On" (the feet) collide; the others have no contact at all
     # (a shank box reaches 4 cm from the ground at toe-off in MASS's own walk). Falls of those bodies
-    # are seen by the recorder from their bounding boxes (deficit.control.rig.Rig.fall_bodies).
+    # are seen by the recorder from their bounding boxes (deficit.model.rig.Rig.fall_bodies).
     for j in model.spec.joints:
         if not _node(model, j.child).contact:
             p.setCollisionFilterGroupMask(body, j.index, 0, 0)

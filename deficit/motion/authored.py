@@ -29,9 +29,9 @@ from functools import lru_cache
 import numpy as np
 from scipy.optimize import least_squares
 
-from deficit.control.kinematics import GRAVITY, Kinematics, quat_to_rotvec, rotvec_to_quat
-from deficit.model.humanoid import SOLE_POINT_M as SOLE_POINT  # middle of the sole, foot frame
-from deficit.model.humanoid import humanoid_spec
+from deficit.skeleton.dynamics import GRAVITY, Kinematics, quat_to_rotvec, rotvec_to_quat
+from deficit.skeleton.humanoid import SOLE_POINT_M as SOLE_POINT  # middle of the sole, foot frame
+from deficit.skeleton.humanoid import humanoid_spec
 from deficit.motion.trajectory import ReferenceTrajectory, quat_slerp
 
 FPS = 60.0

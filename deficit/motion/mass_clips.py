@@ -75,7 +75,7 @@ def _sole_points(kin, rig, traj: ReferenceTrajectory) -> dict:
 
 def _flatten_stance_feet(traj: ReferenceTrajectory, kin, rig) -> None:
     """Turn each stance foot's ankle so its sole is flat (heading kept), blended at the run ends."""
-    from deficit.model.kinematics import quat_mul  # noqa: F401
+    from deficit.skeleton.kinematics import quat_mul  # noqa: F401
     from scipy.spatial.transform import Rotation
 
     from .trajectory import quat_slerp
@@ -139,8 +139,8 @@ def _pose(model, bvh, f: int):
 
 
 def _load_mass_motion(model, path: Path, fps, cover_s, max_duration_s=None) -> ReferenceTrajectory:
-    from deficit.control.kinematics import Kinematics
-    from deficit.control.rig import mass_rig
+    from deficit.skeleton.dynamics import Kinematics
+    from deficit.model.rig import mass_rig
 
     from .retarget import detect_contacts
 

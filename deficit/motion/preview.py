@@ -22,8 +22,8 @@ def render_frames(traj: ReferenceTrajectory, times_s: list[float], views=("side"
     from PIL import Image
     from pybullet_utils.bullet_client import BulletClient
 
-    from ..model.humanoid import humanoid_spec, load_humanoid, make_world
-    from ..model.state import StateIO
+    from deficit.skeleton.humanoid import humanoid_spec, load_humanoid, make_world
+    from deficit.skeleton.state import StateIO
 
     p = BulletClient(pybullet.DIRECT)
     try:

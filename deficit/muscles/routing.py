@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..model.humanoid import HumanoidSpec
-from ..model.kinematics import forward_kinematics, rest_pose
-from ..model.muscleset import MuscleSetFile
+from deficit.skeleton.humanoid import HumanoidSpec
+from deficit.skeleton.kinematics import forward_kinematics, rest_pose
+from deficit.muscles.muscleset import MuscleSetFile
 from .hill import force_length_active, force_length_passive, force_velocity
 
 LBS_RADIUS_M = 0.08  # Lee et al. 2019: intermediate waypoints this close to a joint are blended

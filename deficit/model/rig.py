@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from deficit.model.humanoid import FOOT_BODIES, SOLE_HALF_M, SOLE_POINT_M, STANDING_PELVIS_M, HumanoidSpec
+from deficit.skeleton.humanoid import FOOT_BODIES, SOLE_HALF_M, SOLE_POINT_M, STANDING_PELVIS_M, HumanoidSpec
 
 # DeepMimic's PD gains for the humanoid (humanoid3d character file), per joint class
 KP = {"chest": 1000, "neck": 100, "hip": 500, "knee": 500, "ankle": 400, "shoulder": 400, "elbow": 300}
@@ -187,7 +187,7 @@ def mass_rig(model) -> Rig:
 def rig_for(character) -> Rig:
     """The rig of a deficit Character (the built-in humanoid or an imported MASS model)."""
     if character is None or character.source is None:
-        from deficit.model.humanoid import humanoid_spec
+        from deficit.skeleton.humanoid import humanoid_spec
 
         return humanoid_rig(character.spec if character is not None else humanoid_spec())
     return mass_rig(character.source)

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .humanoid import HumanoidSpec
+from deficit.skeleton.humanoid import HumanoidSpec
 
 
 @dataclass

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import Character
-from .kinematics import forward_kinematics, rest_pose
+from deficit.model import Character
+from deficit.skeleton.kinematics import forward_kinematics, rest_pose
 
 # primary axes per group for `model check`: (dof on the right side, sign of the primary action)
 PRIMARY_AXES = {

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .humanoid import HumanoidSpec
+from deficit.skeleton.humanoid import HumanoidSpec
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:

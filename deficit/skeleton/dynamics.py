@@ -15,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from deficit.model.humanoid import HumanoidSpec, humanoid_spec
-from deficit.model.kinematics import quat_conj, quat_mul, quat_to_rotvec, rotvec_to_quat  # noqa: F401 (re-exported)
+from deficit.skeleton.humanoid import HumanoidSpec, humanoid_spec
+from deficit.skeleton.kinematics import quat_conj, quat_mul, quat_to_rotvec, rotvec_to_quat  # noqa: F401 (re-exported)
 
 GRAVITY = 9.81
 

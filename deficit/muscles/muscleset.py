@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .humanoid import HumanoidSpec
+from deficit.skeleton.humanoid import HumanoidSpec
 
 SIDES = ("right", "left")
 SUFFIX = {"right": "_r", "left": "_l"}
