@@ -113,7 +113,7 @@ def _sides(v: Any) -> list[str]:
 
 
 # Episode options (`options:` in a file; EpisodeConfig.options): name -> (what is expected, check).
-# Only these reach the simulation (deficit.sim.run_episode, deficit.control.policy.load_policy);
+# Only these reach the simulation (deficit.sim.episode.run_episode, deficit.control.policy.load_policy);
 # anything else is refused with the closest valid names, instead of silently running the default.
 def _sim_hz_range() -> tuple[float, float]:
     try:
@@ -169,7 +169,7 @@ def check_options(options: Any, where: str = "options") -> dict:
 
 
 class Thresholds(BaseModel):
-    """Outcome thresholds (see deficit.results.EpisodeConfig)."""
+    """Outcome thresholds (see deficit.sim.records.EpisodeConfig)."""
 
     model_config = ConfigDict(extra="forbid")
 

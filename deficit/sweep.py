@@ -44,7 +44,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from . import __version__
 from .experiment import Experiment
-from .results import (
+from deficit.sim.records import (
     ACT_MEAN_PREFIX,
     ACT_PEAK_PREFIX,
     MUSCLE_SEPARATOR,
@@ -70,7 +70,7 @@ from .results import (
     write_traces,
 )
 
-DEFAULT_EPISODE_FN = "deficit.sim:run_episode"
+DEFAULT_EPISODE_FN = "deficit.sim.episode:run_episode"
 MANIFEST = "manifest.json"
 PLAN = "plan.json"
 PARTS_DIR = "parts"
@@ -761,7 +761,7 @@ def preflight(plan: SweepPlan, character=None) -> None:
 
 
 def canonical(obj: Any) -> str:
-    from .results import canonical_json
+    from deficit.sim.records import canonical_json
 
     return canonical_json(obj)
 
@@ -1084,7 +1084,7 @@ def tolerance_table(df, configs: Sequence[EpisodeConfig]):
     errors               planned episodes of the row that ended in error:* (no outcome: they
                          count as unfinished, never as failures, and are rerun on resume)
 
-    The rule itself is deficit.results.tolerance_walk (also used by the report and the thesis
+    The rule itself is deficit.sim.records.tolerance_walk (also used by the report and the thesis
     comparison)."""
     import numpy as np
     import pandas as pd
@@ -1348,7 +1348,7 @@ def run_sweep(
     workers     local worker processes (spawn); ignored with `scheduler`
     scheduler   Dask scheduler address 'tcp://HOST:PORT', a distributed.Client or a cluster
     episode_fn  'module:function' or a module-level function (config, *, traces) ->
-                EpisodeResult; default deficit.sim.run_episode
+                EpisodeResult; default deficit.sim.episode.run_episode
     progress    called as progress(done, total, row) after each stored episode (row None at start)
 
     On resume, stored episodes are checked against the plan and their traces' sha256

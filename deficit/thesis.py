@@ -86,9 +86,9 @@ et al. report. A trained policy may distribute the load differently.</li>
 def tolerance(rows, success_key: str = "success") -> tuple[float, float, dict]:
     """(tolerated level, first failing level, {level: (successes, seeds, mean frames)}) of one target.
 
-    The sweep's rule (deficit.results.tolerance_walk): episodes that ended in error:* have no
+    The sweep's rule (deficit.sim.records.tolerance_walk): episodes that ended in error:* have no
     outcome, so a level with one is undecided (it stops the walk) unless another seed failed."""
-    from .results import is_error_reason, tolerance_walk
+    from deficit.sim.records import is_error_reason, tolerance_walk
 
     by, planned = {}, {}
     for r in rows:

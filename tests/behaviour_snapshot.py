@@ -39,7 +39,7 @@ EPISODES = {
 
 def _config(spec: dict):
     from deficit.model import load_character
-    from deficit.results import EpisodeConfig
+    from deficit.sim.records import EpisodeConfig
 
     spec = dict(spec)
     model = spec.pop("model", "humanoid")
@@ -61,7 +61,7 @@ def _config(spec: dict):
 
 
 def measure(names=None) -> dict:
-    from deficit.sim import run_episode
+    from deficit.sim.episode import run_episode
 
     out = {}
     for name, spec in EPISODES.items():

@@ -144,7 +144,7 @@ def test_run_refuses_a_duration_that_is_not_a_positive_finite_number(value):
 @pytest.mark.parametrize("value", ["0.001", "1e-300", "0.03"])
 def test_run_refuses_a_duration_shorter_than_one_frame(value):
     """0 frames would be judged a success (nothing to fail)."""
-    from deficit.sim import RECORD_HZ
+    from deficit.sim.episode import RECORD_HZ
 
     assert float(value) < 1 / RECORD_HZ
     res = invoke("run", "--motion", "balance", "--duration", value)
@@ -152,7 +152,7 @@ def test_run_refuses_a_duration_shorter_than_one_frame(value):
 
 
 def test_run_of_exactly_one_frame_is_judged_on_that_frame():
-    from deficit.sim import RECORD_HZ
+    from deficit.sim.episode import RECORD_HZ
 
     res = invoke("run", "--motion", "balance", "--duration", repr(1 / RECORD_HZ), "--json")
     assert res.exit_code == 0, res.output

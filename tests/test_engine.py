@@ -13,13 +13,13 @@ import pytest
 from pybullet_utils.bullet_client import BulletClient
 
 import deficit.engine as engine_module
-import deficit.sim as sim_module
+import deficit.sim.episode as sim_module
 from deficit._quiet import quiet_c_stdout
 from deficit.engine import MuscleSim
 from deficit.skeleton.humanoid import GLOBAL_SCALING, humanoid_urdf_path
 from deficit.skeleton.kinematics import quat_to_matrix, rest_pose
 from deficit.skeleton.state import StateIO
-from deficit.results import EpisodeConfig
+from deficit.sim.records import EpisodeConfig
 
 from _helpers import random_pose
 

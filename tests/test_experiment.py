@@ -144,7 +144,7 @@ def test_flags_override_the_file():
 
 
 def test_options_are_the_ones_the_simulation_reads():
-    """EPISODE_OPTIONS lists exactly the option names deficit.sim and the policy loader read, and
+    """EPISODE_OPTIONS lists exactly the option names deficit.sim.episode and the policy loader read, and
     accepts a valid value of each (an option added there must be added here, or it is refused)."""
     import re
 

@@ -537,8 +537,8 @@ def test_mass_walk_clip_runs_at_full_strength(mass):
     """The walk clip (one 1.09 s gait cycle) through MASS's 284 muscles at 100 % (tracking layer + static
     optimization, no other actuation) at MASS's 600 Hz: 10/10 seeds complete it; walking on falls after
     1.5-2.9 s (README)."""
-    from deficit.results import EpisodeConfig
-    from deficit.sim import run_episode
+    from deficit.sim.records import EpisodeConfig
+    from deficit.sim.episode import run_episode
 
     assert mass.sim_hz == 600.0  # MASS's metadata.txt: the model is simulated at 600 Hz, as in MASS
     for seed in (0, 1):
@@ -603,8 +603,8 @@ def test_heading_helpers():
 def test_mass_walks_on_after_the_clip(mass):
     """Beyond one gait cycle: with the heading frame and the yaw-momentum control, seeds 0-4 walk at
     least 2 s through the muscles (measured 2.2-5.0 s; without them 4 of these 5 fell before 2 s)."""
-    from deficit.results import EpisodeConfig
-    from deficit.sim import run_episode
+    from deficit.sim.records import EpisodeConfig
+    from deficit.sim.episode import run_episode
 
     lasted = []
     for seed in range(5):

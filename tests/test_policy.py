@@ -150,8 +150,8 @@ def test_builtin_clips_loop_as_before(character, motion, loop):
 def test_episode_from_a_user_file_named_walk(tmp_path):
     """End to end: `deficit run --motion my/walk.bvh` runs (it was refused)."""
     from deficit.motion.clips import builtin_path
-    from deficit.results import EpisodeConfig
-    from deficit.sim import run_episode
+    from deficit.sim.records import EpisodeConfig
+    from deficit.sim.episode import run_episode
 
     user = _altered_copy(builtin_path("balance"), tmp_path / "walk.bvh")
     res = run_episode(EpisodeConfig(motion=str(user), duration_s=0.25, seed=0))

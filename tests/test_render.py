@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from deficit.cli.render import render as render_cmd
 from deficit.report import render as R
-from deficit.results import EpisodeConfig
+from deficit.sim.records import EpisodeConfig
 
 W, H = 160, 120
 
@@ -60,7 +60,7 @@ def configs(character):
 @pytest.fixture(scope="module")
 def reference(configs):
     """The full-strength episode simulated without rendering."""
-    from deficit.sim import run_episode
+    from deficit.sim.episode import run_episode
 
     return run_episode(configs[0], traces=False)
 

@@ -13,8 +13,8 @@ import pytest
 
 from deficit.control.policy import builtin_policy_path, load_policy
 from deficit.motion.clips import load_motion
-from deficit.results import EpisodeConfig
-from deficit.sim import RECORD_HZ, run_episode
+from deficit.sim.records import EpisodeConfig
+from deficit.sim.episode import RECORD_HZ, run_episode
 
 HOLD_S = EpisodeConfig().hold_s  # a non-looping clip is held this long after its end (1 s)
 

@@ -4,8 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from deficit.results import EpisodeConfig
-from deficit.sim import run_episode
+from deficit.sim.records import EpisodeConfig
+from deficit.sim.episode import run_episode
 
 
 def _all(character, level):
@@ -110,7 +110,7 @@ def test_survived_frames_equal_clip_frames_for_any_duration():
 
 def test_jumping_jack_without_flight_is_not_success(character, monkeypatch):
     """If the hops stay on the ground the episode is not a success, even if nobody fell."""
-    import deficit.sim as S
+    import deficit.sim.episode as S
 
     r = run_episode(EpisodeConfig(motion="jumping_jack", seed=0, duration_s=2.0), traces=False)
     # the clip's first hop (flight 1.33-1.48 s) is the only one within 2 s; it leaves the ground

@@ -1,8 +1,8 @@
 """Sweeps: expansion, storage, resume after Ctrl-C/SIGKILL, failures, workers, Dask.
 
-Most tests use `fake_episode` (a deterministic, seeded stand-in for deficit.sim.run_episode)
+Most tests use `fake_episode` (a deterministic, seeded stand-in for deficit.sim.episode.run_episode)
 and `FakeCharacter`, passed by dependency injection; worker processes import them from this
-module. `test_real_*` run deficit.sim.run_episode and skip while it does not exist.
+module. `test_real_*` run deficit.sim.episode.run_episode and skip while it does not exist.
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ import pandas as pd
 import pytest
 
 from deficit.experiment import apply_overrides
-from deficit.results import (
+from deficit.sim.records import (
     EpisodeConfig,
     EpisodeResult,
     EpisodeTraces,
@@ -150,7 +150,7 @@ def make_exp(**kw):
 
 def reference(exp) -> pd.DataFrame:
     """The episodes table of `exp` computed in this process, one episode after another."""
-    from deficit.results import result_to_row, rows_to_frame
+    from deficit.sim.records import result_to_row, rows_to_frame
     from deficit.sweep import execute_episode
 
     plan = expand(exp, FakeCharacter())
@@ -727,7 +727,7 @@ def test_invalid_parts_and_traces_are_set_aside_and_rerun(tmp_path):
     assert len(list(rej.glob(f"{done[4]}.*.parquet"))) == 1  # the trace of a part that names another id
     pd.testing.assert_frame_equal(numbers(s.episodes), numbers(reference(exp)))
     # every stored trace is the one its row names
-    from deficit.results import sha256_file
+    from deficit.sim.records import sha256_file
 
     for eid, sha in zip(s.episodes.episode_id, s.episodes.trace_sha256):
         assert sha256_file(traces / f"{eid}.parquet") == sha
@@ -961,19 +961,19 @@ def test_cli_json_says_incomplete_while_errors_remain(tmp_path, monkeypatch):
 
 
 # --------------------------------------------------------------------------------------------
-# Real episodes (deficit.sim.run_episode)
+# Real episodes (deficit.sim.episode.run_episode)
 
 
 def _real_available():
     try:
-        from deficit.sim import run_episode  # noqa: F401
+        from deficit.sim.episode import run_episode  # noqa: F401
         from deficit.model import load_character  # noqa: F401
     except Exception as e:  # not written yet
         return False, str(e)
     return True, ""
 
 
-needs_sim = pytest.mark.skipif(not _real_available()[0], reason="deficit.sim.run_episode not available yet")
+needs_sim = pytest.mark.skipif(not _real_available()[0], reason="deficit.sim.episode.run_episode not available yet")
 
 
 @needs_sim
@@ -986,7 +986,7 @@ def test_real_one_episode_sweep(tmp_path):
     assert (s.ran, s.failed) == (1, 0), s.errors
     row = s.episodes.iloc[0]
     # the stored row is exactly what the episode itself computes (0.5 s of walking at 60%: 15 frames)
-    from deficit.sim import run_episode
+    from deficit.sim.episode import run_episode
 
     direct = run_episode(expand(exp).configs[0], traces=False)
     assert row.clip_frames == 15 and row.survived_frames == direct.survived_frames == 15

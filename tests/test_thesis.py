@@ -15,7 +15,7 @@ import pytest
 
 from deficit import thesis as T
 from deficit.experiment import load_experiment
-from deficit.results import EpisodeConfig, EpisodeResult, EpisodeTraces
+from deficit.sim.records import EpisodeConfig, EpisodeResult, EpisodeTraces
 
 THESIS_TEXT = Path(__file__).resolve().parents[2] / "shared" / "seeds" / "castillo_2023_thesis.txt"
 

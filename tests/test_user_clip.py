@@ -14,8 +14,8 @@ from typer.testing import CliRunner
 from deficit.cli import app
 from deficit.motion.clips import builtin_path, load_motion
 from deficit.motion.retarget import trajectory_to_bvh
-from deficit.results import EpisodeConfig
-from deficit.sim import run_episode
+from deficit.sim.records import EpisodeConfig
+from deficit.sim.episode import run_episode
 
 
 CLIP_S = 4.0  # the user's clip: the first 4 s of the balance clip (its single support starts at 2.62 s)

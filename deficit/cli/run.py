@@ -55,7 +55,7 @@ def run(
 
     Example: deficit run --motion walk --strength gluteus_medius=0.6 --seed 1 --json
     """
-    from ..sim import RECORD_HZ
+    from deficit.sim.episode import RECORD_HZ
 
     C.integer(seed, "--seed", low=0)
     duration = C.duration(duration, frame_hz=RECORD_HZ)
@@ -63,8 +63,8 @@ def run(
         C.output_file(render, "--render", suffixes=(".gif",), what="GIF file")
 
     from ..model import load_character
-    from ..results import EpisodeConfig
-    from ..sim import run_episode
+    from deficit.sim.records import EpisodeConfig
+    from deficit.sim.episode import run_episode
 
     try:
         ch = load_character(model)
@@ -166,7 +166,7 @@ def train(
     from ..control.train import collect_states, realization_error, train_network
     from ..model import load_character
 
-    from ..sim import RECORD_HZ
+    from deficit.sim.episode import RECORD_HZ
 
     seconds = C.duration(seconds, "--seconds", frame_hz=RECORD_HZ)
     C.integer(seeds, "--seeds", low=1)
@@ -216,8 +216,8 @@ def bench_baseline(seeds: int = typer.Option(10, "--seeds", help="Seeds 0..N-1 p
 
     Example: deficit bench baseline --seeds 10 --json
     """
-    from ..results import EpisodeConfig
-    from ..sim import run_episode
+    from deficit.sim.records import EpisodeConfig
+    from deficit.sim.episode import run_episode
 
     C.integer(seeds, "--seeds", low=1)
     out = {"motions": {}}

@@ -25,9 +25,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..results import EpisodeConfig
+from deficit.sim.records import EpisodeConfig
 
-RECORD_HZ = 30.0  # deficit.sim records (and calls frame_callback) at this rate
+RECORD_HZ = 30.0  # deficit.sim.episode records (and calls frame_callback) at this rate
 
 # Look
 BACKGROUND = (236, 238, 242)
@@ -365,7 +365,7 @@ class RenderInfo:
 
 def _simulate_panel(config: EpisodeConfig, width: int, height: int, fps: float,
                     max_seconds: float | None, label: str) -> _Panel:
-    from ..sim import run_episode
+    from deficit.sim.episode import run_episode
 
     panel = _Panel(config, width, height, fps, max_seconds, label=label)
     try:

@@ -13,7 +13,7 @@ Definitions used throughout:
   missing seeds could still change its outcome stops the walk; a row with any level missing
   episodes is marked incomplete. Episodes that ended in `error:*` (they raised, their worker
   died, they timed out) have no outcome: they count as missing, never as failures (the rule is
-  `deficit.results.tolerance_walk`, the one the sweep's tolerance.csv uses).
+  `deficit.sim.records.tolerance_walk`, the one the sweep's tolerance.csv uses).
 - *Compensation* of a muscle at a level: its mean activation in the weakened episode minus its mean
   activation in the level-1.0 episode of the same motion and seed, both averaged over the time
   both episodes were alive (a fall shortens an episode; comparing over the common window keeps
@@ -28,7 +28,7 @@ from functools import lru_cache
 import numpy as np
 import pandas as pd
 
-from ..results import SUCCESS_RULES, is_error_reason, level_verdict, tolerance_walk
+from deficit.sim.records import SUCCESS_RULES, is_error_reason, level_verdict, tolerance_walk
 from .results import KEY, LEVEL_DECIMALS, Results, split_muscles
 
 
@@ -45,7 +45,7 @@ def level_label(level: float) -> str:
 
 def _level_verdict(n_success: int, n_done: int, n_planned: int, rule: str) -> bool | None:
     """True/False once the level's outcome is decided under `rule`, None while unfinished seeds
-    could still change it (deficit.results.level_verdict)."""
+    could still change it (deficit.sim.records.level_verdict)."""
     return level_verdict(n_success, n_done, n_planned, rule)
 
 

@@ -1,6 +1,6 @@
 """Episode data types, the result schema, and crash-safe file writes.
 
-`EpisodeConfig` is everything one episode needs; `deficit.sim.run_episode(config)` returns an
+`EpisodeConfig` is everything one episode needs; `deficit.sim.episode.run_episode(config)` returns an
 `EpisodeResult`. The sweep turns each result into one row of `episodes.parquet`/`episodes.csv`
 (`result_to_row`) and one `traces/<episode_id>.parquet` file (`write_traces`).
 

@@ -17,11 +17,11 @@ import time
 
 import numpy as np
 
-from .engine import MuscleSim
-from .model import load_character
+from deficit.engine import MuscleSim
+from deficit.model import load_character
 from deficit.skeleton.humanoid import SIM_HZ_RANGE, STANDING_PELVIS_M
 from deficit.skeleton.kinematics import forward_kinematics, quat_to_matrix
-from .results import EpisodeConfig, EpisodeResult, EpisodeTraces, group_activation_from_traces
+from deficit.sim.records import EpisodeConfig, EpisodeResult, EpisodeTraces, group_activation_from_traces
 
 RECORD_HZ = 30.0  # traces and survival frames at the clips' frame rate
 DEFAULT_FALL_HEIGHT_M = 0.55  # pelvis height below which the character has fallen (standing: 0.88 m)
@@ -146,7 +146,7 @@ def reference_flights(reference, min_flight_s: float = 0.05, until_s: float | No
 
 def build_policy(config: EpisodeConfig, character):
     """(trajectory layer, coordinator, clip fps, loop, cycle_s, default duration) for the episode."""
-    from .control.policy import load_policy
+    from deficit.control.policy import load_policy
 
     return load_policy(config.policy, config.motion, character, config.options, duration_s=config.duration_s)
 
