@@ -17,7 +17,7 @@ from PIL import Image
 from deficit.report import synthetic as S
 from deficit.report import tables as T
 from deficit.report.html import build_report, render_report
-from deficit.report.results import load_results
+from deficit.report.load import load_results
 
 EXTRA = [("Thesis comparison", "<table id='thesis-table'><tr><td>walk</td></tr></table>")]
 

@@ -27,7 +27,7 @@ from markupsafe import Markup
 from .. import __version__
 from . import plots as P
 from . import tables as T
-from .results import KEY, load_results
+from .load import KEY, load_results
 
 TOP_RANKED = 8  # rows of the compensation ranking shown per experiment (all go to the CSV)
 TOP_COMPENSATORS = 4  # compensating muscles drawn in the trace figures

@@ -23,7 +23,7 @@ from matplotlib import colormaps  # noqa: E402
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from .results import Results, split_muscles  # noqa: E402
+from .load import Results, split_muscles  # noqa: E402
 from .tables import cycle_average, level_label, phase_wraps  # noqa: E402
 
 STYLE = {

@@ -29,7 +29,7 @@ import numpy as np
 import pandas as pd
 
 from deficit.sim.records import SUCCESS_RULES, is_error_reason, level_verdict, tolerance_walk
-from .results import KEY, LEVEL_DECIMALS, Results, split_muscles
+from .load import KEY, LEVEL_DECIMALS, Results, split_muscles
 
 
 def level_key(level: float) -> str:
