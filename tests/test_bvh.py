@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from deficit.motion.bvh import BVHError, Bvh, BvhJoint, parse_bvh, read_bvh, write_bvh
+from deficit.motion.bvh.data import BVHError, Bvh, BvhJoint
+from deficit.motion.bvh.parse import parse_bvh, read_bvh
+from deficit.motion.bvh.write import write_bvh
 
 MASS_MOTION = next((str(p) for p in (
     __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "reference" / "mass" / "motion",

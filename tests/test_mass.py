@@ -245,7 +245,7 @@ def test_zero_activation_does_not_hold_it_up(mass):
 
 @needs_ref
 def test_bvh_walk_drives_the_skeleton_kinematically(mass):
-    from deficit.motion.bvh import read_bvh
+    from deficit.motion.bvh.parse import read_bvh
 
     bvh = read_bvh(REF / "motion" / "walk.bvh")
     m = mass.source
@@ -590,7 +590,7 @@ def test_mass_walk_reference_yaw_momentum(mass):
 
 
 def test_heading_helpers():
-    from deficit.control.tracking import _heading, _rot_y
+    from deficit.control.layers.tracking import _heading, _rot_y
 
     for a in (-3.0, -1.2, 0.0, 0.4, 2.9):
         R = _rot_y(a)

@@ -19,7 +19,9 @@ from typer.testing import CliRunner
 
 from _mocap import ASF_UNIT_M, chain_text, cmu_like_text, daz_like_text
 from deficit.cli.motion import app as motion_app
-from deficit.motion.bvh import BVHError, parse_bvh, read_bvh, write_bvh
+from deficit.motion.bvh.data import BVHError
+from deficit.motion.bvh.parse import parse_bvh, read_bvh
+from deficit.motion.bvh.write import write_bvh
 from deficit.motion.presets import detect_preset
 from deficit.motion.retarget import gait_metrics, guess_unit, retarget
 

@@ -8,7 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from deficit.cli.motion import app
-from deficit.motion.bvh import write_bvh
+from deficit.motion.bvh.write import write_bvh
 
 runner = CliRunner()
 

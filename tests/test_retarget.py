@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from deficit.motion.bvh import Bvh, BvhJoint, read_bvh, write_bvh
+from deficit.motion.bvh.data import Bvh, BvhJoint
+from deficit.motion.bvh.parse import read_bvh
+from deficit.motion.bvh.write import write_bvh
 from deficit.motion.presets import MappingError, detect_preset
 from deficit.motion.retarget import (
     FEET, humanoid_fk, kinematic_quality, retarget, sole_points,

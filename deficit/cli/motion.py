@@ -21,7 +21,7 @@ def _fail(msg: str) -> None:
 
 def _guard(fn):
     """Turn expected errors (bad files, mappings, names) into a one-line message and exit code 2."""
-    from deficit.motion.bvh import BVHError
+    from deficit.motion.bvh.data import BVHError
     from deficit.motion.clips import MotionError
     from deficit.motion.presets import MappingError
 
@@ -35,7 +35,7 @@ def _guard(fn):
 
 def motion_info(file: str, preset: str | None = None, mapping: str | None = None) -> dict:
     """Facts about a clip as a JSON-able dict (what `deficit motion info` prints)."""
-    from deficit.motion.bvh import read_bvh
+    from deficit.motion.bvh.parse import read_bvh
     from deficit.motion.clips import load_motion, require_frames, resolve_motion_path
     from deficit.motion.presets import (
         PRESETS, REQUIRED_ROLES, ROLES, MappingError, _match_preset, detect_preset, is_humanoid_skeleton,

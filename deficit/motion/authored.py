@@ -14,7 +14,7 @@ How they are made (also in motions/README.md):
     feet otherwise. In the jumping jack's flight phases the centre of mass follows the ballistic
     parabola given by the take-off velocity of a constant-acceleration push.
   * Jumping jack details that a torque-only tracking controller needs (measured, see
-    deficit.control.tracking): the push runs from a 0.14 m crouch and ends with the knees still
+    deficit.control.layers.tracking): the push runs from a 0.14 m crouch and ends with the knees still
     bent (pelvis 0.04 m below standing; a push ending on straight legs kicks the feet backward
     and pitches the body forward), the legs tuck a little in flight (knees +0.6 rad at mid-flight,
     hips half of that) so the feet clearly leave the ground, and the arms rise during the
@@ -396,7 +396,7 @@ def write_builtin_bvh(out_dir=None) -> list:
     """Write balance.bvh and jumping_jack.bvh into deficit/assets/motions (or out_dir)."""
     import os
 
-    from deficit.motion.bvh import trajectory_to_bvh
+    from deficit.motion.retarget import trajectory_to_bvh
 
     if out_dir is None:
         out_dir = os.path.join(os.path.dirname(os.path.dirname(__file__)), "assets", "motions")

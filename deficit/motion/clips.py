@@ -15,7 +15,8 @@ import os
 
 import numpy as np
 
-from .bvh import BVHError, read_bvh
+from .bvh.data import BVHError
+from .bvh.parse import read_bvh
 from .presets import is_humanoid_skeleton, load_mapping_yaml
 from .trajectory import ReferenceTrajectory
 

@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .bvh import BVHError, read_bvh
+from .bvh.data import BVHError
+from .bvh.parse import read_bvh
 from .retarget import WINDOW_PAD_S
 from .trajectory import ReferenceTrajectory, close_loop, repeat_cycles
 

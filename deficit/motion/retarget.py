@@ -31,7 +31,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from deficit.skeleton.humanoid import FOOT_BODIES, SOLE_HALF_M, SOLE_POINT_M, STANDING_PELVIS_M, humanoid_spec
-from .bvh import Bvh, BvhJoint, write_bvh
+from .bvh.data import Bvh, BvhJoint
+from .bvh.write import write_bvh
 from .presets import (
     HUMANOID_JOINTS, PRESETS, ROLES, MappingError, detect_preset, missing_roles,
 )

@@ -1,0 +1,1 @@
+"""BVH files: the in-memory clip (data), reading with checks (parse), writing (write)."""
