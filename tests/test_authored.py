@@ -109,7 +109,7 @@ def test_jumping_jack_reps_shoulders_hips_flight(jack):
 def test_bvh_round_trip(tmp_path, balance):
     pytest.importorskip("deficit.motion.retarget")
     from deficit.motion.clips import load_motion
-    from deficit.motion.retarget import trajectory_to_bvh
+    from deficit.motion.humanoid_bvh import trajectory_to_bvh
 
     tr = balance[0]
     path = tmp_path / "balance.bvh"

@@ -120,7 +120,7 @@ def test_round_trip_any_order_and_subset(tmp_path):
 def test_humanoid_trajectory_round_trip(tmp_path):
     from deficit.motion.clips import load_motion
     from deficit.motion.deepmimic import deepmimic_motion_path, load_deepmimic_motion
-    from deficit.motion.retarget import trajectory_to_bvh
+    from deficit.motion.humanoid_bvh import trajectory_to_bvh
 
     tr = load_deepmimic_motion(deepmimic_motion_path("walk"))
     tr.fps = 30.0

@@ -23,7 +23,9 @@ from deficit.motion.bvh.data import BVHError
 from deficit.motion.bvh.parse import parse_bvh, read_bvh
 from deficit.motion.bvh.write import write_bvh
 from deficit.motion.presets import detect_preset
-from deficit.motion.retarget import gait_metrics, guess_unit, retarget
+from deficit.motion.contacts import gait_metrics
+from deficit.motion.source_skeleton import guess_unit
+from deficit.motion.retarget import retarget
 
 REPO = Path(__file__).resolve().parents[1]
 CMU_REF = Path(os.environ.get("DEFICIT_CMU_REF", REPO.parent / "shared" / "reference" / "cmu"))

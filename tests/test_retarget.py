@@ -12,9 +12,8 @@ from deficit.motion.bvh.data import Bvh, BvhJoint
 from deficit.motion.bvh.parse import read_bvh
 from deficit.motion.bvh.write import write_bvh
 from deficit.motion.presets import MappingError, detect_preset
-from deficit.motion.retarget import (
-    FEET, humanoid_fk, kinematic_quality, retarget, sole_points,
-)
+from deficit.motion.contacts import FEET, humanoid_fk, kinematic_quality, sole_points
+from deficit.motion.retarget import retarget
 
 MASS_MOTION = next((str(p) for p in (
     __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "reference" / "mass" / "motion",
@@ -275,7 +274,7 @@ def test_mass_walk_resampled_to_control_rate():
 
 def test_builtin_walk():
     from deficit.motion.clips import load_motion
-    from deficit.motion.retarget import contact_phases
+    from deficit.motion.contacts import contact_phases
 
     w = load_motion("walk")
     assert w.fps == 30 and w.loop

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from deficit.cli import app
 from deficit.motion.clips import builtin_path, load_motion
-from deficit.motion.retarget import trajectory_to_bvh
+from deficit.motion.humanoid_bvh import trajectory_to_bvh
 from deficit.sim.records import EpisodeConfig
 from deficit.sim.episode import run_episode
 

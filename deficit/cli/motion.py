@@ -41,9 +41,9 @@ def motion_info(file: str, preset: str | None = None, mapping: str | None = None
         PRESETS, REQUIRED_ROLES, ROLES, MappingError, _match_preset, detect_preset, is_humanoid_skeleton,
         load_mapping_yaml, mapping_coverage,
     )
-    from deficit.motion.retarget import (
-        contact_phases, kinematic_quality, resolve_mapping, retarget,
-    )
+    from deficit.motion.contacts import contact_phases, kinematic_quality
+    from deficit.motion.source_skeleton import resolve_mapping
+    from deficit.motion.retarget import retarget
 
     path = resolve_motion_path(file)
     bvh = read_bvh(path)
@@ -158,7 +158,8 @@ def retarget_cmd(
     Example: deficit motion retarget mocap/walk_cmu.bvh -o motions/my_walk.bvh --fps 30
     """
     from deficit.motion.clips import load_motion
-    from deficit.motion.retarget import kinematic_quality, trajectory_to_bvh
+    from deficit.motion.contacts import kinematic_quality
+    from deficit.motion.humanoid_bvh import trajectory_to_bvh
 
     def run():
         traj = load_motion(file, fps=fps, preset=preset, mapping=str(mapping) if mapping else None, ground=ground)
@@ -195,3 +196,24 @@ def preview_cmd(
 
     _guard(run)
     typer.echo(f"wrote {out}")
+
+
+@app.command("import-mot")
+def import_mot_cmd(
+    file: Path = typer.Argument(..., help="An OpenSim coordinate file (.mot/.sto) of a Rajagopal/gait2392-style model."),
+    out: Path = typer.Option(..., "-o", "--out", help="Output BVH on the humanoid's skeleton."),
+    fps: Optional[float] = typer.Option(None, help="Resample to this rate (default: the file's)."),
+    knee_flexion: str = typer.Option("auto", help="Sign of knee flexion in the file: auto, positive "
+                                     "(Rajagopal) or negative (gait2392)."),
+    scale: Optional[float] = typer.Option(None, help="Root translation scale (default: humanoid leg / model leg)."),
+):
+    """Turn an OpenSim IK result into a clip for `deficit run --motion OUT.bvh` (axes: deficit.osim.import_mot).
+
+    Example: deficit motion import-mot ik_output_walk.mot -o motions/lab_walk.bvh
+    """
+    from deficit.osim.import_mot import import_mot
+
+    info = _guard(lambda: import_mot(file, out, fps=fps, knee_flexion=knee_flexion, scale=scale))
+    typer.echo(f"wrote {out}: {info['frames']} frames at {info['fps']:g} fps ({info['duration_s']:.2f} s); "
+               f"{info['style']}-style (knee flexion {info['knee_flexion']}), root scale {info['scale']:g}; "
+               f"{len(info['ignored'])} coordinates not represented")

@@ -396,7 +396,7 @@ def write_builtin_bvh(out_dir=None) -> list:
     """Write balance.bvh and jumping_jack.bvh into deficit/assets/motions (or out_dir)."""
     import os
 
-    from deficit.motion.retarget import trajectory_to_bvh
+    from deficit.motion.humanoid_bvh import trajectory_to_bvh
 
     if out_dir is None:
         out_dir = os.path.join(os.path.dirname(os.path.dirname(__file__)), "assets", "motions")

@@ -116,7 +116,9 @@ def load_motion(name_or_path: str | os.PathLike, fps: float | None = None, prese
     A BVH on the humanoid's own skeleton (as written by `trajectory_to_bvh`) is read without
     retargeting, so it round-trips losslessly. Raises MotionError, BVHError or MappingError.
     """
-    from .retarget import FEET, detect_contacts, humanoid_bvh_to_trajectory, retarget, sole_points
+    from .contacts import FEET, detect_contacts, sole_points
+    from .humanoid_bvh import humanoid_bvh_to_trajectory
+    from .retarget import retarget
 
     path = resolve_motion_path(name_or_path)
     base = os.path.splitext(os.path.basename(path))[0]
@@ -165,7 +167,7 @@ def build_walk_clip(path: str | None = None, cycles: int = 5) -> ReferenceTrajec
     `close_loop` spreads that mismatch over the cycle, then `cycles` cycles are written at 30 fps.
     """
     from .deepmimic import deepmimic_motion_path, load_deepmimic_motion
-    from .retarget import trajectory_to_bvh
+    from .humanoid_bvh import trajectory_to_bvh
     from .trajectory import close_loop, repeat_cycles
 
     one = load_deepmimic_motion(deepmimic_motion_path("walk"), name="walk")

@@ -143,7 +143,7 @@ def _load_mass_motion(model, path: Path, fps, cover_s, max_duration_s=None) -> R
     from deficit.skeleton.dynamics import Kinematics
     from deficit.model.rig import mass_rig
 
-    from .retarget import detect_contacts
+    from .contacts import detect_contacts
 
     bvh = read_bvh(path)
     if bvh.num_frames < 2:
