@@ -38,6 +38,12 @@ def _mount() -> None:
         app.command("render")(render_cli.render)
     except ImportError:
         pass
+    try:  # OpenSim checks (issue 14); opensim itself is imported only when a command runs
+        from . import validate as validate_cli
+
+        app.add_typer(validate_cli.app, name="validate")
+    except ImportError:
+        pass
     try:
         from . import report as report_cli
 
