@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 
 install:
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install -e '.[test]'
+	$(BIN)/pip install -e '.[test,opensim]'
 	@# headless Chromium for the report's browser test (Debian package; the test skips without it)
 	@if ! command -v chromium >/dev/null 2>&1; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
