@@ -395,9 +395,9 @@ def _raising_app(exc):
 
 def _expected_cases(tmp_path):
     from deficit.control.policy import PolicyError
-    from deficit.model.mass import MassFormatError
+    from deficit.model.mass.files import MassFormatError
     from deficit.motion.bvh.data import BVHError
-    from deficit.experiments.sweep import SweepError, UnknownNameError
+    from deficit.experiments.errors import SweepError, UnknownNameError
 
     p = str(tmp_path / "[bold]res:x:0")
     return [

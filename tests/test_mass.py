@@ -13,7 +13,8 @@ import pytest
 
 from deficit.model import load_character
 from deficit.skeleton.kinematics import axis_angle_to_quat, forward_kinematics, quat_mul, rest_pose
-from deficit.model.mass import MassFormatError, build_mass_model
+from deficit.model.mass.files import MassFormatError
+from deficit.model.mass.importer import build_mass_model
 
 REPO = Path(__file__).resolve().parents[1]
 REF = Path(os.environ.get("DEFICIT_MASS_REF", REPO.parent / "shared" / "reference" / "mass"))
@@ -590,7 +591,7 @@ def test_mass_walk_reference_yaw_momentum(mass):
 
 
 def test_heading_helpers():
-    from deficit.control.layers.tracking import _heading, _rot_y
+    from deficit.control.layers.balance import _heading, _rot_y
 
     for a in (-3.0, -1.2, 0.0, 0.4, 2.9):
         R = _rot_y(a)

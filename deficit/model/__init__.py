@@ -31,7 +31,7 @@ class Character:
     name: str
     spec: HumanoidSpec
     muscles: MuscleSetFile
-    source: object = None  # the importer's model (deficit.model.mass.MassModel for mass:PATH), or None
+    source: object = None  # the importer's model (deficit.model.mass.importer.MassModel for mass:PATH), or None
     base_pos: tuple = DEFAULT_BASE_POS  # base position at the rest pose, feet on the ground
     primary_axes: dict | None = None  # group -> (dof, sign, action) for `model check`; None: the humanoid's
     sim_hz: float = DEFAULT_SIM_HZ  # physics rate its episodes run at (MASS models: metadata.txt's sim_hz)
@@ -40,7 +40,7 @@ class Character:
         """Load this character into a connected PyBullet client, every motor disabled; returns its body id."""
         if self.source is None:
             return load_humanoid(p, base_pos if base_pos is not None else self.base_pos, base_quat)
-        from .mass import load_urdf_character
+        from .mass.urdf import load_urdf_character
 
         return load_urdf_character(p, self.source, base_pos, base_quat)
 
@@ -123,7 +123,7 @@ def _load(name: str, muscle_file: str | None) -> Character:
         path = muscle_file or str(asset_path("humanoid_muscles.yaml"))
         return Character(name=name, spec=spec, muscles=load_muscle_file(path, spec))
     if name.startswith("mass:"):
-        from .mass import mass_character
+        from .mass.importer import mass_character
 
         if muscle_file is not None:
             raise ValueError(f"model {name!r}: give the muscle XML in the model spec (mass:human.xml,muscles.xml)")
