@@ -12,7 +12,7 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from deficit.cli.render import render as render_cmd
-from deficit.report import render as R
+from deficit.report.render import draw, gif, stored
 from deficit.sim.records import EpisodeConfig
 
 W, H = 160, 120
@@ -82,14 +82,14 @@ def results_dir(tmp_path_factory, configs, reference):
 
 
 def test_colour_and_width_go_white_to_red_and_thicker():
-    assert R.activation_color(0.0) == (255, 255, 255)
-    assert R.activation_color(1.0) == (255, 0, 0)
-    assert R.activation_color(0.5) == (255, 128, 128)
-    assert R.activation_color(float("nan")) == (255, 255, 255)
-    widths = [R.activation_width(a) for a in np.linspace(0, 1, 6)]
+    assert draw.activation_color(0.0) == (255, 255, 255)
+    assert draw.activation_color(1.0) == (255, 0, 0)
+    assert draw.activation_color(0.5) == (255, 128, 128)
+    assert draw.activation_color(float("nan")) == (255, 255, 255)
+    widths = [draw.activation_width(a) for a in np.linspace(0, 1, 6)]
     assert widths[0] == 1 and widths[-1] == 5 and widths == sorted(widths)
-    assert [R.kept_frame(k, 15) for k in range(1, 7)] == [False, True, False, True, False, True]
-    assert R.expected_frame_count(36, 10) == 12 and R.expected_frame_count(45, 30) == 45
+    assert [gif.kept_frame(k, 15) for k in range(1, 7)] == [False, True, False, True, False, True]
+    assert gif.expected_frame_count(36, 10) == 12 and gif.expected_frame_count(45, 30) == 45
 
 
 def test_high_activation_draws_red_muscles_zero_draws_none(character):
@@ -99,8 +99,8 @@ def test_high_activation_draws_red_muscles_zero_draws_none(character):
     try:
         target = np.array([0.0, 0.85, 0.0])
         M = sim.muscles.M
-        zero = np.asarray(R.draw_frame(sim, np.zeros(M), target, W * 2, H * 2)).astype(int)
-        high = np.asarray(R.draw_frame(sim, np.ones(M), target, W * 2, H * 2)).astype(int)
+        zero = np.asarray(draw.draw_frame(sim, np.zeros(M), target, W * 2, H * 2)).astype(int)
+        high = np.asarray(draw.draw_frame(sim, np.ones(M), target, W * 2, H * 2)).astype(int)
     finally:
         sim.close()
     assert zero.std() > 10  # not blank: ground, sky, body
@@ -122,7 +122,7 @@ def test_cli_renders_a_stored_episode(results_dir, configs, reference, tmp_path)
     assert size == (W, H)
     # frame_callback runs at every recorded frame up to (not at) the frame a fall is detected
     recorded = reference.clip_frames if reference.survived else reference.survived_frames - 1
-    assert len(frames) == R.expected_frame_count(recorded, 10)
+    assert len(frames) == gif.expected_frame_count(recorded, 10)
     if reference.success:
         assert len(frames) == 12
     for f in frames:
@@ -134,11 +134,11 @@ def test_cli_renders_a_stored_episode(results_dir, configs, reference, tmp_path)
 
 def test_compare_puts_two_episodes_side_by_side(configs, tmp_path):
     full, weak = configs
-    out = R.render_episode_gif(full, tmp_path / "cmp.gif", compare=weak, fps=10, width=W, height=H,
+    out = gif.render_episode_gif(full, tmp_path / "cmp.gif", compare=weak, fps=10, width=W, height=H,
                                max_seconds=0.5)
     size, frames = _gif_frames(out)
     assert size == (2 * W, H)
-    assert len(frames) == R.expected_frame_count(15, 10) == 5
+    assert len(frames) == gif.expected_frame_count(15, 10) == 5
     left, right = frames[-1][:, :W], frames[-1][:, W:]
     assert left.std() > 10 and right.std() > 10
     # the weakened stance-leg abductors and their helpers work harder: more red on the right
@@ -153,8 +153,8 @@ def test_unknown_episode_lists_valid_ids(results_dir, configs, tmp_path):
     assert full.episode_id() in text and weak.episode_id() in text
     assert "hip_abductors (right) 20%" in text and "not run yet" in text
     assert not (tmp_path / "x.gif").exists()
-    with pytest.raises(R.RenderError, match="no such results directory"):
-        R.resolve_episode(tmp_path / "nope", "abcd")
+    with pytest.raises(gif.RenderError, match="no such results directory"):
+        stored.resolve_episode(tmp_path / "nope", "abcd")
 
 
 def test_config_rebuilt_from_row_and_manifest_without_plan(tmp_path, configs):
@@ -168,25 +168,25 @@ def test_config_rebuilt_from_row_and_manifest_without_plan(tmp_path, configs):
            "muscles": ";".join(weak.strength), "side": "right", "level": 0.2, "seed": 0, "survived_frames": 36,
            "success": True}
     (d / "parts" / f"{weak.episode_id()}.json").write_text(json.dumps(row))
-    st = R.resolve_episode(d, weak.episode_id())
+    st = stored.resolve_episode(d, weak.episode_id())
     assert st.config.episode_id() == weak.episode_id(), st.warnings
     assert st.row["level"] == 0.2
 
 
 def test_bad_requests_are_clear_errors(configs, tmp_path):
     full, _ = configs
-    with pytest.raises(R.RenderError, match=".gif"):
-        R.render_episode_gif(full, tmp_path / "x.mp4")
-    with pytest.raises(R.RenderError, match="fps"):
-        R.render_episode_gif(full, tmp_path / "x.gif", fps=60)
+    with pytest.raises(gif.RenderError, match=".gif"):
+        gif.render_episode_gif(full, tmp_path / "x.mp4")
+    with pytest.raises(gif.RenderError, match="fps"):
+        gif.render_episode_gif(full, tmp_path / "x.gif", fps=60)
 
 
 @pytest.mark.slow
 def test_walk_render_full_size(tmp_path):
     cfg = EpisodeConfig(motion="walk", duration_s=4.0)
-    info = R.render_episodes(cfg, tmp_path / "walk.gif")
+    info = gif.render_episodes(cfg, tmp_path / "walk.gif")
     r = info.results[0]
     recorded = r.clip_frames if r.survived else r.survived_frames - 1
-    assert info.frames == R.expected_frame_count(recorded, 15) and info.size == (480, 360)
+    assert info.frames == gif.expected_frame_count(recorded, 15) and info.size == (480, 360)
     size, frames = _gif_frames(tmp_path / "walk.gif")
     assert len(frames) == info.frames and max(_red_pixels(f) for f in frames) > 0

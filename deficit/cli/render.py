@@ -53,7 +53,8 @@ def render(
 
     Example: deficit render results/balance --episode 9665b6c0805e545e --compare 172832c9b50f8136 -o weak_vs_full.gif
     """
-    from ..report.render import RECORD_HZ, RenderError, render_episodes, resolve_episode
+    from ..report.render.gif import RECORD_HZ, RenderError, render_episodes
+    from ..report.render.stored import resolve_episode
 
     # every argument is checked before anything is simulated
     C.finite_number(fps, "--fps", low=0.0, low_open=True, high=RECORD_HZ, what="frame rate")

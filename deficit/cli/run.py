@@ -78,7 +78,7 @@ def run(
     except (KeyError, ValueError, FileNotFoundError, NotImplementedError) as e:
         fail(str(e).strip('"'))
     if render:
-        from ..report.render import RenderError, render_episode_gif
+        from ..report.render.gif import RenderError, render_episode_gif
 
         try:
             out = render_episode_gif(cfg, render)
