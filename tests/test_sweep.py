@@ -498,7 +498,7 @@ def test_cli_errors_and_json(tmp_path, monkeypatch):
 
 
 def test_bench_sweep_reports_throughput(monkeypatch):
-    from deficit.bench_sweep import bench_sweep
+    from deficit.bench.throughput import bench_sweep
 
     # Episodes that wait 0.4 s without using the CPU: two workers overlap them whatever else runs on
     # the 2 shared cores, so the bench must see two workers finish the same episodes faster; the

@@ -1,6 +1,6 @@
 """Sweep throughput: episodes per minute and simulated s per wall s per worker, 1 vs 2 workers.
 
-    python -m deficit.bench_sweep [--motion balance] [--episodes 8] [--duration 3] [--repeat 3] [--json]
+    python -m deficit.bench.throughput [--motion balance] [--episodes 8] [--duration 3] [--repeat 3] [--json]
 
 Each worker count runs the same episodes (level 1.0, seeds 0..N-1, so every episode has the
 same length and the workers stay balanced) into a fresh temporary directory. Throughput is
@@ -23,7 +23,7 @@ from typing import Any, Callable, Sequence
 
 
 def _one_run(plan, n: int, episode_fn, character) -> dict[str, Any]:
-    from .sweep import run_sweep
+    from deficit.sweep import run_sweep
 
     with tempfile.TemporaryDirectory(prefix=f"deficit-bench-{n}w-") as tmp:
         cpu0 = _children_cpu_s()
@@ -84,8 +84,8 @@ def bench_sweep(
     "speedup_at_full_cpu_share": n_hi/n_lo x the ratio of an episode's CPU cost}. A run has
     episodes_per_min, steady_episodes_per_min, sim_s_per_wall_s(_per_worker), startup_s,
     worker_cpu_share, episode_cpu_s_median, ..."""
-    from .experiment import apply_overrides
-    from .sweep import expand, load_character
+    from deficit.experiment import apply_overrides
+    from deficit.sweep import expand, load_character
 
     if character is None:
         character = load_character("humanoid")
@@ -138,7 +138,7 @@ def _loadavg():
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m deficit.bench_sweep", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m deficit.bench.throughput", description=__doc__.split("\n\n")[0])
     ap.add_argument("--motion", default="balance")
     ap.add_argument("--group", default=None)
     ap.add_argument("--episodes", type=int, default=8)
