@@ -1,0 +1,110 @@
+"""The muscle-model oracle (issue 14 §3): Rajagopal 2016 through OpenSim beside the humanoid.
+
+Needs the `opensim` module (skipped, saying so, when it is missing; `make install` installs it) and
+../shared/reference/opensim/Rajagopal2016.osim (or $DEFICIT_OPENSIM_REF; skipped when absent).
+
+OpenSim-side reference values:
+  - DESIGN.md "OpenSim on this machine": vastus intermedius 4.2 cm at the knee, gluteus medius 2
+    4.9 cm about hip adduction, at the default pose. Measured here with opensim 4.6 at the default
+    pose (all coordinates zero): 4.59 cm and 4.36 cm. DESIGN.md's figures are not reproduced to
+    better than 9 % / 11 %; the values measured here are pinned (±0.05 cm) and DESIGN.md's checked
+    to 12 %.
+  - Rajagopal2016.osim (read as XML here): 80 muscles, total mass 75.337 kg.
+The comparison's acceptance (moment arms within 30 %, capacity per kg within 35 %, same sign) is
+not met by today's humanoid: the anatomy issue 15 fixes it. That test is xfail(strict): it fails
+the day the model passes, to be turned into a plain test.
+"""
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deficit.osim import have_opensim
+
+REPO = Path(__file__).resolve().parents[1]
+REF = Path(os.environ.get("DEFICIT_OPENSIM_REF", REPO.parent / "shared" / "reference" / "opensim"))
+pytestmark = [
+    pytest.mark.skipif(not (REF / "Rajagopal2016.osim").is_file(), reason=f"Rajagopal2016.osim not at {REF}"),
+    pytest.mark.skipif(not have_opensim(), reason="the opensim module is not installed "
+                       "(pip install 'deficit[opensim]'; `make install` installs it)"),
+]
+
+
+@pytest.fixture(scope="module")
+def raj():
+    from deficit.osim.oracle import Rajagopal
+
+    return Rajagopal(REF)
+
+
+@pytest.fixture(scope="module")
+def comparison():
+    from deficit.osim.oracle import compare
+
+    return compare(REF)
+
+
+def test_the_model_as_loaded(raj):
+    assert len(raj.names) == 80 and len(raj.right_leg) == 40
+    assert raj.mass_kg == pytest.approx(75.337, abs=1e-3)
+
+
+def test_opensim_moment_arms_known_values(raj):
+    knee = raj.moment_arms("knee_angle_r", 0.0, ["vasint_r", "recfem_r", "bflh_r"])
+    hip = raj.moment_arms("hip_adduction_r", 0.0, ["glmed2_r"])
+    # measured here (opensim 4.6, default pose); negative = extends the knee / abducts the hip
+    assert knee["vasint_r"] == pytest.approx(-0.0459, abs=5e-4)
+    assert hip["glmed2_r"] == pytest.approx(-0.0436, abs=5e-4)
+    # DESIGN.md's 4.2 and 4.9 cm, within 12 % (see the module docstring)
+    assert abs(knee["vasint_r"]) == pytest.approx(0.042, rel=0.12)
+    assert abs(hip["glmed2_r"]) == pytest.approx(0.049, rel=0.12)
+    assert knee["bflh_r"] > 0.02  # the hamstring flexes the knee (flexion positive in Rajagopal)
+
+
+def test_opensim_moment_arms_follow_known_trends(raj):
+    v = [-raj.moment_arms("knee_angle_r", np.radians(d), ["vasint_r"])["vasint_r"] for d in (0, 30, 60, 90)]
+    assert v[0] > v[1] > v[2] > v[3] > 0.015  # the quadriceps' moment arm shrinks with flexion
+    sol = [-raj.moment_arms("ankle_angle_r", np.radians(d), ["soleus_r"])["soleus_r"] for d in (-30, 0, 15)]
+    assert all(0.03 < s < 0.06 for s in sol)  # Achilles moment arm ~4-5 cm
+
+
+def test_the_comparison_covers_every_action_and_group(comparison):
+    acts = {c["action"] for c in comparison["capacity"]}
+    assert acts == {"hip_flexion", "hip_adduction", "hip_rotation", "knee", "ankle"}
+    groups = {m["group"] for m in comparison["moment_arms"]}
+    assert {"iliopsoas", "gluteus_maximus", "gluteus_medius", "hamstrings", "vasti", "gastrocnemius",
+            "soleus", "tibialis_anterior"} <= groups
+    # the OpenSim side has the expected signs everywhere (extensors negative about hip flexion, ...)
+    for m in comparison["moment_arms"]:
+        want = {"iliopsoas": 1, "gluteus_maximus": -1, "gluteus_medius": -1, "gluteus_minimus": -1,
+                "hamstrings": 1, "vasti": -1, "rectus_femoris": -1, "gastrocnemius": -1, "soleus": -1,
+                "tibialis_anterior": 1}[m["group"]]
+        assert np.sign(m["rajagopal_m_scaled"]) == want, m
+    assert comparison["humanoid_mass_kg"] == pytest.approx(45.0, abs=0.01)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 15: the humanoid's anatomy does not yet meet the oracle "
+                   "(moment arms within 30 %, capacity per kg within 35 %, same sign)")
+def test_humanoid_matches_rajagopal_within_the_acceptance(comparison):
+    from deficit.osim.oracle import format_table
+
+    print("\n".join(format_table(comparison)))  # the discrepancies, shown with -rxX / on failure
+    bad = [m for m in comparison["moment_arms"] + comparison["capacity"] if not m["ok"]]
+    assert not bad, "\n".join(
+        f"{m.get('group', m.get('direction'))} {m['action']} {m['angle_deg']} deg: {100 * m['rel_diff']:+.0f} %"
+        for m in bad)
+
+
+def test_validate_muscles_cli_json():
+    import json
+
+    from typer.testing import CliRunner
+
+    from deficit.cli import app
+
+    r = CliRunner().invoke(app, ["validate", "muscles", "--json", "--ref", str(REF)])
+    assert r.exit_code == 0, r.output
+    j = json.loads(r.output)
+    assert j["summary"]["moment_arms_total"] == len(j["moment_arms"]) > 30
+    assert j["length_ratio"] == pytest.approx(0.831416 / 0.804425, rel=1e-4)
