@@ -704,7 +704,7 @@ def _default_policy_files(motion: str, pkg: Path, character=None) -> list[str]:
         p = builtin_policy_file(motion)  # by content: a user file named walk.bvh is no built-in
         files = [str(p)] if p is not None else []
         if builtin_motion(motion) == "walk":  # the walk's trajectory layer reads DeepMimic's TF checkpoint
-            from .control.deepmimic import default_checkpoint_path
+            from .control.layers.deepmimic import default_checkpoint_path
 
             prefix = default_checkpoint_path()
             files += sorted(str(f) for f in Path(prefix).parent.glob(Path(prefix).name + ".*"))

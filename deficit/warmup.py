@@ -3,7 +3,7 @@
 `make install` runs `python -m deficit.warmup`, so tests, sweeps and parallel workers find numba's
 cache ready instead of compiling (and writing the cache) at the same time. It lives at the top of
 the package because it exercises every stage's kernels: the muscles' (deficit.muscles.kernels) and
-the coordinators' solvers (deficit.control.solvers).
+the coordinators' solvers (deficit.control.coordinators.solvers).
 """
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import numpy as np
 
 
 def warmup() -> None:
-    from .control.coordinator import StaticOptimization
-    from .control.solvers import bounded_ridge
+    from deficit.control.coordinators.static_optimization import StaticOptimization
+    from deficit.control.coordinators.solvers import bounded_ridge
     from .model import load_character
 
     ch = load_character("humanoid")

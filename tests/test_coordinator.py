@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 from scipy.optimize import lsq_linear
 
-from deficit.control.coordinator import StaticOptimization
-from deficit.control.network import NetworkCoordinator, reachable_pairs
+from deficit.control.coordinators.static_optimization import StaticOptimization
+from deficit.control.coordinators.network import NetworkCoordinator, reachable_pairs
 from deficit.control.train import Dataset, realization_error, train_network
 
 from _helpers import frames, random_pose
@@ -83,7 +83,7 @@ class _NoActivation:
         pass
 
     def solve(self, tau_des, G, capacity, passive, lower=None, upper=None):
-        from deficit.control.coordinator import CoordinatorOutput
+        from deficit.control.registry import CoordinatorOutput
 
         return CoordinatorOutput(activation=np.zeros(G.shape[1]), torque=G @ passive)
 
@@ -115,7 +115,7 @@ def test_network_learns_to_coordinate(character, layer):
 
 
 def test_active_set_agrees_with_projected_newton(layer, problem):
-    from deficit.control.solvers import active_set_ridge, bounded_ridge
+    from deficit.control.coordinators.solvers import active_set_ridge, bounded_ridge
 
     G, cap, pas, rng = problem
     A = np.ascontiguousarray(G * cap)

@@ -6,14 +6,14 @@ import pybullet
 import pytest
 from pybullet_utils.bullet_client import BulletClient
 
-from deficit.control.deepmimic import (
+from deficit.control.layers.deepmimic import (
     ACTION_JOINTS,
     DEEPMIMIC_GAINS,
     DeepMimicActor,
     DeepMimicWalkLayer,
     qmul,
 )
-from deficit.control.validate import run_torque_only
+from deficit.sim.torque_only import run_torque_only
 from deficit.skeleton.humanoid import humanoid_spec, load_humanoid, make_world
 from deficit.skeleton.state import StateIO
 from deficit.motion.deepmimic import deepmimic_motion_path, load_deepmimic_motion, trajectory_to_deepmimic
@@ -166,12 +166,8 @@ def test_layer_returns_torques_only(world, layer):
 # -- torque-only walking -------------------------------------------------------------------------
 
 
-class _Zero:
-    name, control_hz = "zero", 30.0
-
-    def reset(self, p, body, io, rng):
-        self.inner = DeepMimicWalkLayer(random_phase=False)
-        self.inner.reset(p, body, io, rng)
+class _Zero(DeepMimicWalkLayer):
+    """DeepMimic's start, no torques."""
 
     def desired_torques(self, p, body, io, state, t_s):
         return np.zeros(28)
@@ -180,13 +176,13 @@ class _Zero:
 def test_zero_torque_falls():
     r = run_torque_only(_Zero(), 3.0, seed=0)
     # a dropped body: a knee is on the ground after 0.29 s (measured)
-    assert r["fell"] and r["survived_s"] < 0.5, (r["survived_s"], r["fall_reason"])
+    assert not r["survived"] and r["t_end_s"] < 0.5, (r["t_end_s"], r["fall_reason"])
 
 
 def test_short_walk(layer):
     r = run_torque_only(layer, 3.0, seed=0)
-    assert not r["fell"], r["fall_reason"]
-    assert r["survived_s"] == pytest.approx(3.0)
+    assert r["survived"], r["fall_reason"]
+    assert r["t_end_s"] == pytest.approx(3.0)
     # measured 2.38 m in 3 s (0.79 m/s)
     assert r["displacement_m"] > 1.8 and r["distance_m"] > 1.8
     # DESIGN: its stable-PD torques peak at hip ~200 N·m (measured 155 right, 200 = its force limit, left)
@@ -210,7 +206,7 @@ def test_random_phase_reset(world):
 @pytest.mark.parametrize("seed", range(5))
 def test_walk_20s(layer, seed):
     r = run_torque_only(layer, 20.0, seed=seed)
-    assert not r["fell"], (seed, r["survived_s"], r["fall_reason"])
+    assert r["survived"], (seed, r["t_end_s"], r["fall_reason"])
     assert r["displacement_m"] > 5.0
 
 
@@ -218,7 +214,7 @@ def test_walk_20s(layer, seed):
 @pytest.mark.parametrize("seed", range(5))
 def test_walk_20s_random_phase(seed):
     r = run_torque_only(DeepMimicWalkLayer(random_phase=True), 20.0, seed=seed)
-    assert not r["fell"], (seed, r["survived_s"], r["fall_reason"])
+    assert r["survived"], (seed, r["t_end_s"], r["fall_reason"])
 
 
 # measured (10/10 seeds x 20 s): hip flexion/extension 150, hip abduction/rotation 90, knee 80, ankle 60
@@ -233,7 +229,7 @@ WALKING_LIMITS = {"right_hip.z": 150, "left_hip.z": 150, "right_hip.x": 90, "lef
 def test_walk_clipped_to_limits(layer):
     for seed in range(3):
         r = run_torque_only(layer, 20.0, seed=seed, torque_limits=WALKING_LIMITS)
-        assert not r["fell"], (seed, r["survived_s"], r["fall_reason"])
+        assert r["survived"], (seed, r["t_end_s"], r["fall_reason"])
         assert max(r["peak_torque_per_joint"].values()) <= 150 + 1e-9
 
 
@@ -241,11 +237,11 @@ def test_walk_clipped_to_limits(layer):
 def test_walk_fails_with_weak_hips(layer):
     lim = dict(WALKING_LIMITS, **{"right_hip.z": 90, "left_hip.z": 90})
     r = run_torque_only(layer, 20.0, seed=0, torque_limits=lim)
-    assert r["fell"]
+    assert not r["survived"]
 
 
 def test_torque_limit_vector():
-    from deficit.control.validate import torque_limit_vector
+    from deficit.sim.torque_only import torque_limit_vector
 
     names = humanoid_spec().dof_names
     v = torque_limit_vector({"right_hip": 100, "right_hip.z": 150, "neck": 5})

@@ -67,7 +67,7 @@ def test_weak_gluteus_medius_is_compensated_at_identical_states(character, monke
     the other hip abductors' (gluteus minimus, TFL) by > 0.04, in most states. Measured rises: own
     0.046-0.051, synergists 0.074-0.080, in 80-90% / 87-97% of the states. (Comparing two episodes
     instead compares two different trajectories: noise.)"""
-    from deficit.control.coordinator import StaticOptimization
+    from deficit.control.coordinators.static_optimization import StaticOptimization
 
     names = character.muscle_names
     gm = [names.index(m) for m in character.resolve("gluteus_medius", "both")]
@@ -110,14 +110,14 @@ def test_survived_frames_equal_clip_frames_for_any_duration():
 
 def test_jumping_jack_without_flight_is_not_success(character, monkeypatch):
     """If the hops stay on the ground the episode is not a success, even if nobody fell."""
-    import deficit.sim.episode as S
+    import deficit.sim.outcome as O
 
     r = run_episode(EpisodeConfig(motion="jumping_jack", seed=0, duration_s=2.0), traces=False)
     # the clip's first hop (flight 1.33-1.48 s) is the only one within 2 s; it leaves the ground
     assert r.success and r.flights == r.reference_flights == 1
     # require 0.2 s flights (the clip's are 0.10-0.16 s): the same hops now do not count
-    monkeypatch.setattr(S, "MIN_FLIGHT_S", 0.2)
-    monkeypatch.setattr(S, "reference_flights", lambda ref, m=0.05, until_s=None: 2)
+    monkeypatch.setattr(O, "MIN_FLIGHT_S", 0.2)
+    monkeypatch.setattr(O, "reference_flights", lambda ref, m=0.05, until_s=None: 2)
     r = run_episode(EpisodeConfig(motion="jumping_jack", seed=0, duration_s=2.0), traces=False)
     assert r.reference_flights == 2 and r.flights == 0
     assert r.survived and r.fall_reason == "no_flight"  # nobody fell: the motion was not performed

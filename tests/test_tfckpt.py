@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from deficit.control import tfckpt
-from deficit.control.deepmimic import default_checkpoint_path
+from deficit.control.layers.deepmimic import default_checkpoint_path
 
 
 def _have_ckpt():

@@ -1,11 +1,15 @@
 """Tracking layer: our kinematics against PyBullet, and torque-only episodes (issue 4, section 5)."""
+import math
+
 import numpy as np
 import pybullet
 import pytest
 from pybullet_utils.bullet_client import BulletClient
 
 from deficit.skeleton.dynamics import Kinematics, inertia_from_pybullet, quat_to_mat, state_velocity
-from deficit.control.tracking import REALISTIC_LIMITS, SOLE_POINT, TrackingLayer, run_torque_only, torque_limit_vector
+from deficit.control.layers.tracking import SOLE_POINT, TrackingLayer
+from deficit.model.rig import REALISTIC_LIMITS
+from deficit.sim.torque_only import run_torque_only, torque_limit_vector
 from deficit.skeleton.humanoid import humanoid_spec, load_humanoid, make_world
 from deficit.skeleton.state import StateIO
 from deficit.motion.authored import balance_clip, jumping_jack_clip
@@ -82,19 +86,25 @@ def test_torque_limits_vector():
 
 def test_balance_single_leg_torque_only(balance):
     """Into single-leg stance and ~1.5 s on the right leg, from a perturbed start, torques only."""
-    r = run_torque_only(TrackingLayer(balance), seed=1, hold_s=0.0, duration_s=4.6)
+    r = run_torque_only(TrackingLayer(balance), 4.6, seed=1)
     assert r["survived"] and r["achieved"], r["fall_reason"]
     assert r["t_end_s"] >= 4.59
-    assert r["mean_ee_dev_m"] < 0.02  # measured 0.0045 m
+    assert r["mean_ee_dev_m"] < 0.02  # measured 0.0030 m
     assert r["flights"] == []
 
 
 def test_zero_torque_collapses(balance):
     """The same runner reports a fall when the layer's torques are not applied (tests can fail)."""
-    r = run_torque_only(TrackingLayer(balance), seed=1, hold_s=0.0, duration_s=2.0, torque_scale=0.0)
-    assert not r["survived"] and r["fall_reason"].startswith("pelvis low"), r["fall_reason"]
-    # as fast as a dropped body: free fall from the clip's 0.87 m pelvis to 0.5 m takes 0.275 s (measured 0.30 s)
-    assert 0.27 < r["t_end_s"] < 0.4, r["t_end_s"]
+    from deficit.model.rig import rig_for
+    from deficit.sim.outcome import RECORD_HZ, fall_height_m
+
+    r = run_torque_only(TrackingLayer(balance), 2.0, seed=1, torque_scale=0.0, frames_at=(0.0,))
+    assert not r["survived"] and r["fall_reason"] == "pelvis_low", r["fall_reason"]
+    # as fast as a dropped body: free fall from the start's pelvis height to the fall height (the
+    # episode's rule), seen at the next 30 Hz check (0.875 -> 0.55 m: 0.258 s; measured 0.30 s)
+    h0 = r["frames"][0.0].base_pos[1]
+    t_free = math.sqrt(2.0 * (h0 - fall_height_m(rig_for(None))) / 9.81)
+    assert t_free <= r["t_end_s"] <= t_free + 2.0 / RECORD_HZ, (r["t_end_s"], t_free)
 
 
 def test_reference_pose_and_reset(world, balance):
@@ -151,7 +161,7 @@ def test_jumping_jack_rep_hops_leave_ground_and_land_upright(jack):
     t_land = [s[0] for s in jack.segments if s[2] == "absorb"][1]  # second touch-down (feet together)
     t_chk = t_land + 0.4
     layer = TrackingLayer(jack)
-    r = run_torque_only(layer, seed=0, hold_s=0.0, duration_s=t_chk + 0.05, frames_at=(t_chk,))
+    r = run_torque_only(layer, t_chk + 0.05, seed=0, frames_at=(t_chk,))
     assert r["survived"] and r["achieved"], r["fall_reason"]
     hops = [f for f in r["flights"] if f[2] >= 0.05]
     assert len(hops) == 2, r["flights"]
@@ -176,7 +186,7 @@ def test_full_clip_ten_seeds(clip_fn):
     clip = clip_fn()
     ok = 0
     for seed in range(10):
-        r = run_torque_only(TrackingLayer(clip), seed=seed, hold_s=1.0)
+        r = run_torque_only(TrackingLayer(clip), seed=seed, hold_s=1.0, stop_on_fail=True)
         hops_ok = True
         if clip.name == "jumping_jack":
             hops_ok = sum(1 for _, _, d in r["flights"] if d >= 0.05) >= 6
@@ -190,6 +200,6 @@ def test_jumping_jack_ten_seeds_torques_085():
     clip = jumping_jack_clip()
     ok = 0
     for seed in range(10):
-        r = run_torque_only(TrackingLayer(clip), seed=seed, hold_s=1.0, torque_scale=0.85)
+        r = run_torque_only(TrackingLayer(clip), seed=seed, hold_s=1.0, torque_scale=0.85, stop_on_fail=True)
         ok += bool(r["success"] and sum(1 for _, _, d in r["flights"] if d >= 0.05) >= 6)
     assert ok >= 9

@@ -12,7 +12,7 @@ import argparse
 import json
 
 from ..model import asset_path, load_character
-from .coordinator import StaticOptimization
+from deficit.control.coordinators.static_optimization import StaticOptimization
 from .policy import BUILTIN_MOTIONS, default_policy, save_policy
 from .train import collect_states, realization_error, train_network
 

@@ -34,13 +34,10 @@ from typing import Any
 import numpy as np
 
 from ..model import Character, asset_path
+from .registry import PolicyError, layer_class, make_coordinator, make_layer
 
 FORMAT_VERSION = 2
 BUILTIN_MOTIONS = ("walk", "balance", "jumping_jack")
-
-
-class PolicyError(ValueError):
-    """A checkpoint cannot be used (wrong character, clip, format)."""
 
 
 @dataclass
@@ -56,6 +53,11 @@ class Policy:
     meta: dict = field(default_factory=dict)
 
     def phase(self, t_s: float) -> float:
+        """The layer's own phase if it keeps one (Layer.phase), else the clip's time: the cycle's
+        fraction for looping clips, the clip's for the others."""
+        own = self.layer.phase(t_s)
+        if own is not None:
+            return own
         if self.loop:
             return (t_s / self.cycle_s) % 1.0
         return min(max(t_s / max(self.clip_duration_s, 1e-9), 0.0), 1.0)
@@ -141,41 +143,6 @@ def load_reference(motion: str, character: Character | None = None, duration_s: 
     return load_motion(motion, max_duration_s=None if duration_s is None else float(duration_s) + REFERENCE_TAIL_S)
 
 
-def make_layer(kind: str, motion: str, config: dict, character: Character | None = None,
-               duration_s: float | None = None):
-    if kind == "deepmimic_walk":
-        if imported_model(character) is not None:
-            raise PolicyError(f"the DeepMimic walk layer drives only the built-in humanoid, not {character.name!r}")
-        from .deepmimic import DeepMimicWalkLayer
-
-        return DeepMimicWalkLayer(**config)
-    if kind in ("tracking", "whole_body"):
-        from .tracking import TrackingLayer
-        from .wholebody import WholeBodyLayer
-
-        cls = TrackingLayer if kind == "tracking" else WholeBodyLayer
-        mass = imported_model(character) is not None
-        return cls(load_reference(motion, character, duration_s), character=character if mass else None, **config)
-    raise PolicyError(f"unknown trajectory layer kind {kind!r} (expected deepmimic_walk, tracking or whole_body)")
-
-
-def make_coordinator(kind: str, character: Character, config: dict, state_dict=None):
-    from .coordinator import StaticOptimization
-
-    ndof, M = len(character.spec.dof_names), len(character.muscle_names)
-    if kind == "static_optimization":
-        cfg = {k: v for k, v in config.items() if k != "kind"}
-        return StaticOptimization(ndof, M, **cfg)
-    if kind == "network":
-        from .network import NetworkCoordinator
-
-        return NetworkCoordinator.from_config(character, config, state_dict)
-    raise PolicyError(f"unknown coordinator kind {kind!r} (expected network or static_optimization)")
-
-
-LAYER_KINDS = ("deepmimic_walk", "tracking", "whole_body")
-
-
 def default_policy(motion: str, character: Character, coordinator: str | None = None,
                    layer: str | None = None, duration_s: float | None = None) -> Policy:
     """The built-in policy of a motion: the DeepMimic walk layer for the humanoid's walk, the tracking
@@ -186,8 +153,7 @@ def default_policy(motion: str, character: Character, coordinator: str | None = 
     # the DeepMimic walk layer for the built-in walk only (by name or identical content), not for a
     # user file that happens to be called walk.bvh
     kind = layer or ("deepmimic_walk" if builtin_motion(motion, character) == "walk" else "tracking")
-    if kind not in LAYER_KINDS:
-        raise PolicyError(f"unknown trajectory layer {kind!r}; valid: {', '.join(LAYER_KINDS)}")
+    layer_class(kind)  # an unknown kind is refused naming the registered ones
     # walk: mass matrix and bias forces of the stable PD every 2nd step (120 Hz): measured torque-only
     # 10/10 seeds walk 20 s, straighter paths than every step, ~15% faster
     cfg = {"mass_matrix_every": 2, "bias_every": 2} if kind == "deepmimic_walk" else {}
@@ -197,16 +163,21 @@ def default_policy(motion: str, character: Character, coordinator: str | None = 
     return _assemble(layer, coord, mid, sha256_file(src), {"trajectory_layer": {"kind": kind, "config": cfg}})
 
 
-def _assemble(layer, coord, mid, clip_sha, meta) -> Policy:
-    ref = layer.reference
+def clip_timing(ref) -> tuple[bool, float, float]:
+    """(loop, cycle_s, clip_duration_s) of a reference trajectory."""
     # loop: the trajectory's own detection from the clip's content (DeepMimic "wrap", or the last
     # pose repeating the first with the root travelling), never the clip's name
     loop = bool(getattr(ref, "loop", False))
     # cycle_s: one gait cycle for clips repeated at load time (MASS walk), else the clip
     # a reference cut to the episode's window keeps the whole clip's duration (phase, default length)
     clip_s = float(getattr(ref, "clip_duration_s", None) or ref.duration_s)
+    return loop, float(getattr(ref, "cycle_s", clip_s)), clip_s
+
+
+def _assemble(layer, coord, mid, clip_sha, meta) -> Policy:
+    loop, cycle_s, clip_s = clip_timing(layer.reference)
     return Policy(layer=layer, coordinator=coord, motion_id=mid, clip_sha256=clip_sha, loop=loop,
-                  cycle_s=float(getattr(ref, "cycle_s", clip_s)), clip_duration_s=clip_s, meta=meta)
+                  cycle_s=cycle_s, clip_duration_s=clip_s, meta=meta)
 
 
 def save_policy(path: str | Path, policy: Policy, character: Character, training: dict | None = None,
@@ -220,15 +191,15 @@ def save_policy(path: str | Path, policy: Policy, character: Character, training
         "format_version": FORMAT_VERSION,
         "character": {"id": character.name, "muscle_sha256": character.muscles.sha256},
         "motion": {"id": policy.motion_id, "clip_sha256": policy.clip_sha256},
-        "rates": {"control_hz": float(getattr(policy.layer, "control_hz", 30.0)), "sim_hz": character.sim_hz,
+        "rates": {"control_hz": float(policy.layer.control_hz), "sim_hz": character.sim_hz,
                   "coordinator_hz": character.sim_hz / policy.coordinator_every},
         "trajectory_layer": policy.meta.get("trajectory_layer", {"kind": "unknown", "config": {}}),
         "coordinator": {"kind": coord.kind, "config": coord.config(),
-                        "state_dict": coord.state_dict() if hasattr(coord, "state_dict") else None},
+                        "state_dict": coord.state_dict()},
         "training": training or {},
         "versions": _versions(),
         "alternates": {k: {"kind": c.kind, "config": c.config(),
-                           "state_dict": c.state_dict() if hasattr(c, "state_dict") else None}
+                           "state_dict": c.state_dict()}
                        for k, c in (alternates or {}).items()},
     }
     path = Path(path)

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..model import Character
 from ..muscles import force_length_active, force_length_passive
-from .network import TORQUE_SCALE_NM, NetworkCoordinator, reachable_pairs
+from deficit.control.coordinators.network import TORQUE_SCALE_NM, NetworkCoordinator, reachable_pairs
 
 
 @dataclass

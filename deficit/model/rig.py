@@ -26,7 +26,7 @@ KP = {"chest": 1000, "neck": 100, "hip": 500, "knee": 500, "ankle": 400, "should
 KD = {"chest": 100, "neck": 10, "hip": 50, "knee": 50, "ankle": 40, "shoulder": 40, "elbow": 30}
 HUMANOID_MASS_KG = 45.0  # the humanoid the gains were tuned for (DeepMimic's, at scale 0.25)
 
-# realistic caps for a 45 kg body, N·m (brief)
+# realistic caps for a 45 kg body, N·m (brief); per DoF: deficit.sim.torque_only.torque_limit_vector
 REALISTIC_LIMITS = {"chest": 80, "neck": 20, "hip": 90, "knee": 80, "ankle": 60, "shoulder": 40, "elbow": 20}
 
 # joint names of other skeletons -> the humanoid's gain class (MASS: deficit.model.mass.importer.JOINT_NAMES)
@@ -77,16 +77,6 @@ class Rig:
         """(4, 3) sole corners in the foot link frame."""
         hx, hz = self.sole_half
         return np.array([self.sole_point + np.array([sx * hx, 0.0, sz * hz]) for sx in (-1, 1) for sz in (-1, 1)])
-
-    def torque_limits(self, limits: dict | None = None) -> np.ndarray:
-        """Per-DoF caps from {'hip': 90, ...} (gain class) or {'right_hip': 90, ...}; mass-scaled."""
-        limits = limits or REALISTIC_LIMITS
-        scale = self.gain_scale if limits is REALISTIC_LIMITS else 1.0
-        out = []
-        for j in self.dof_joint:
-            v = limits.get(j, limits.get(self.gain_class[j], np.inf))
-            out.append(v * scale)
-        return np.asarray(out, dtype=float)
 
 
 def _gains(spec: HumanoidSpec, gain_class: dict, scale: float):

@@ -22,9 +22,10 @@ from deficit.skeleton.humanoid import humanoid_spec
 from deficit.skeleton.kinematics import axis_angle_to_quat, quat_to_rotvec, rotvec_to_quat
 from deficit.skeleton.kinematics import quat_conj as qconj
 from deficit.skeleton.kinematics import quat_mul as qmul
-from ..motion.deepmimic import deepmimic_motion_path, load_deepmimic_motion
-from ..motion.trajectory import ReferenceTrajectory
-from .tfckpt import TensorBundle
+from deficit.motion.deepmimic import deepmimic_motion_path, load_deepmimic_motion
+from deficit.motion.trajectory import ReferenceTrajectory
+from deficit.control.registry import LayerBase, PolicyError
+from deficit.control.tfckpt import TensorBundle
 
 # DeepMimic's pybullet env (humanoid_stable_pd.py / pybullet_deep_mimic_env.py), per joint:
 # kp, kd, max force (N·m)
@@ -128,7 +129,7 @@ def action_to_targets(action: np.ndarray) -> dict:
 # the layer
 
 
-class DeepMimicWalkLayer:
+class DeepMimicWalkLayer(LayerBase):
     """Trajectory layer for walking: DeepMimic policy -> PD targets (30 Hz) -> stable-PD torques.
 
     Parameters
@@ -146,7 +147,16 @@ class DeepMimicWalkLayer:
                       URDF default 0.5 makes the policy fall in 4 of 5 seeds); None leaves it alone
     """
 
-    name = "deepmimic_walk"
+    name = kind = "deepmimic_walk"
+
+    @classmethod
+    def for_motion(cls, motion, config, character=None, duration_s=None):
+        """DeepMimic's walk on the built-in humanoid (its clip and policy are its own, not `motion`'s)."""
+        from deficit.control.policy import imported_model
+
+        if imported_model(character) is not None:
+            raise PolicyError(f"the DeepMimic walk layer drives only the built-in humanoid, not {character.name!r}")
+        return cls(**config)
 
     def __init__(
         self,

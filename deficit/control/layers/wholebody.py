@@ -34,7 +34,7 @@ import numpy as np
 from scipy.optimize import nnls
 
 from deficit.skeleton.dynamics import quat_conj, quat_mul, quat_to_rotvec
-from deficit.control.tracking import TrackingLayer
+from deficit.control.layers.tracking import TrackingLayer
 
 
 def _clip_norm(x: np.ndarray, m: float) -> np.ndarray:
@@ -45,7 +45,7 @@ def _clip_norm(x: np.ndarray, m: float) -> np.ndarray:
 class WholeBodyLayer(TrackingLayer):
     """Trajectory layer for walking: whole-body inverse dynamics with contact forces."""
 
-    name = "whole_body"
+    name = kind = "whole_body"
 
     def __init__(self, reference, character=None, *, omega_legs: float = 14.0, omega_upper: float = 10.0,
                  omega_swing: float = 18.0, com_kp: float = 30.0, com_kd: float = 10.0, orient_kp: float = 150.0,

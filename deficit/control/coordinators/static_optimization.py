@@ -7,7 +7,7 @@ the passive force; both already carry the strength scales s, which is how a weak
 shows up to a coordinator.
 
 `StaticOptimization` solves   min_a ½‖A a − (τ_des − τ_p)‖² + ½ ε ‖a‖²   s.t. 0 ≤ a ≤ 1
-exactly with a primal active-set method (deficit/control/solvers.py: `active_set_ridge`): the free
+exactly with a primal active-set method (deficit/control/coordinators/solvers.py: `active_set_ridge`): the free
 activations of a working set are solved in closed form, a_F = A_Fᵀ (A_F A_Fᵀ + ε I)⁻¹ r, an
 ndof×ndof system however many muscles there are; warm-started from the previous step's solution.
 On 480 consecutive walk steps: 0.58 ms per solve and a lower objective than 100 iterations of
@@ -15,16 +15,9 @@ projected Newton (2.8 ms). `bounded_ridge` (projected Newton) is kept as a cross
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-
-@dataclass
-class CoordinatorOutput:
-    activation: np.ndarray  # (M,) in [0, 1]
-    torque: np.ndarray  # (ndof,) realized torque A a + τ_p
-    iterations: int = 0
+from deficit.control.registry import CoordinatorOutput
 
 
 class StaticOptimization:
@@ -41,11 +34,19 @@ class StaticOptimization:
         self.w = np.ones(ndof) if dof_weights is None else np.asarray(dof_weights, dtype=float)
         self.a: np.ndarray | None = None
 
+    @classmethod
+    def from_config(cls, character, config: dict, state_dict=None) -> "StaticOptimization":
+        cfg = {k: v for k, v in config.items() if k != "kind"}
+        return cls(len(character.spec.dof_names), len(character.muscle_names), **cfg)
+
     def reset(self) -> None:
         self.a = None
 
     def config(self) -> dict:
         return {"kind": self.kind, "effort_weight": self.eps, "tol": self.tol, "max_iter": self.max_iter}
+
+    def state_dict(self) -> None:
+        return None  # nothing learned
 
     def solve(self, tau_des: np.ndarray, G: np.ndarray, capacity: np.ndarray, passive: np.ndarray,
               lower: np.ndarray | None = None, upper: np.ndarray | None = None) -> CoordinatorOutput:
@@ -53,7 +54,7 @@ class StaticOptimization:
 
         lower/upper (M,): the activations reachable this step (activation dynamics); default [0, 1].
         """
-        from .solvers import active_set_ridge
+        from deficit.control.coordinators.solvers import active_set_ridge
 
         sw = np.sqrt(self.w)
         A = np.ascontiguousarray((G * capacity[None, :]) * sw[:, None])

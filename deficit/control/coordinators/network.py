@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .coordinator import CoordinatorOutput
+from deficit.control.registry import CoordinatorOutput
 
 TORQUE_SCALE_NM = 100.0  # input/loss normalization of torques
 

@@ -1,0 +1,235 @@
+"""Balance of the tracking layer through the supporting legs (deficit.control.layers.tracking).
+
+`BalanceMixin._balance`: gravity compensation of every joint not in a supporting leg; a centre-of-mass
+force (Coros et al. 2010, "virtual model") toward the COM target relative to the actual feet, its
+centre of pressure clamped to the support and shifted to damp the whole-body angular momentum
+(jumps), the load split between the feet by that centre of pressure and mapped to each leg by a
+foot-rooted COM Jacobian; a pelvis pitch/roll torque through the stance hips; walking: the yaw
+momentum about the COM steered toward the clip's; each ankle's torque clamped so its centre of
+pressure stays on the sole. The frame helpers (`_heading`, `_rot_y`, `_mat_to_quat`) are shared
+with the foot placement (deficit.control.layers.placement).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from deficit.skeleton.dynamics import GRAVITY, cross3, quat_conj, quat_mul, quat_to_mat, quat_to_rotvec
+
+
+def _mat_to_quat(R: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_quat()
+
+
+def _heading(R: np.ndarray) -> float:
+    """Heading (rad about +Y) of a frame: the angle of its +X axis in the ground plane."""
+    return float(np.arctan2(-R[2, 0], R[0, 0]))
+
+
+def _rot_y(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+
+class BalanceMixin:
+    """Balance terms of TrackingLayer (its attributes: kin, rig, params, foot/leg indices)."""
+
+    def _sole_low(self, F) -> dict:
+        """Height of each foot's lowest sole corner."""
+        out = {}
+        for sd in ("right", "left"):
+            b = self.foot_body[sd]
+            pts = F.pos[b] + (self.sole_point + self._corners) @ F.R[b].T
+            out[sd] = float(pts[:, 1].min())
+        return out
+
+    def _gravity_comp(self, F, exclude_dofs) -> np.ndarray:
+        kin = self.kin
+        ax, org = F.dof_axes()
+        csub = F.subtree_com()
+        b = self.dof_body
+        # torque to hold each dof's subtree: (axis x (c_sub - o)) . (m_sub g y)
+        r = csub[b] - org[6:]
+        a = ax[6:]
+        t = (a[:, 2] * r[:, 0] - a[:, 0] * r[:, 2]) * kin.sub_mass[b] * GRAVITY
+        t[exclude_dofs] = 0.0
+        return t
+
+    def _balance(self, F, v, ref, i, stance, push_acc=None) -> np.ndarray:
+        kin = self.kin
+        pr = self.params
+        m = kin.total_mass
+        stance_dofs = np.concatenate([self.leg_dofs[s] for s in stance])
+        tau = self._gravity_comp(F, stance_dofs)
+        # COM state
+        Jc = F.com_jacobian()
+        c = F.com_total
+        cv = Jc @ v
+        # COM target relative to the actual supporting feet
+        soles, sup_act, sup_ref = self._support(F, ref, i, stance)
+        c_tgt = c.copy()
+        Rh = self._Rh
+        off = ref.com[i] - sup_ref
+        c_tgt[[0, 2]] = sup_act[[0, 2]] + (off if Rh is None else Rh @ off)[[0, 2]]
+        a = np.zeros(3)
+        v_tgt = ref.com_vel[i].copy() if Rh is None else Rh @ ref.com_vel[i]
+        a_ref = ref.com_acc[i] if Rh is None else Rh @ ref.com_acc[i]
+        if pr["drift_gain"] > 0.0:
+            # hops drift: ask for a small horizontal COM velocity back toward the clip's absolute
+            # COM, so the take-off (and the landing placed under the predicted COM) undo the drift
+            v_tgt[[0, 2]] += np.clip(pr["drift_gain"] * (ref.com[i] - c)[[0, 2]], -pr["drift_vmax"], pr["drift_vmax"])
+        a[[0, 2]] = pr["com_kp"] * (c_tgt - c)[[0, 2]] + pr["com_kd"] * (v_tgt - cv)[[0, 2]] + a_ref[[0, 2]]
+        # vertical: pelvis height (not COM height, arms move) with the reference acceleration
+        y, yv = F.pos[1, 1], v[1]
+        if push_acc is not None:  # late take-off: continue the push
+            a[[0, 2]] = pr["com_kd"] * (v_tgt - cv)[[0, 2]]
+            a[1] = push_acc
+        else:
+          a[1] = ref.root_acc[i][1] + pr["height_kp"] * (ref.root_pos[i][1] + (sup_act[1] - sup_ref[1]) - y) + pr["height_kd"] * (ref.root_vel[i][1] - yv)
+        Fc = m * (a + np.array([0.0, GRAVITY, 0.0]))
+        Fc[1] = max(Fc[1], 0.0)
+        # implied centre of pressure, clamped to the support polygon (bounding box of the soles)
+        h = max(c[1] - sup_act[1], 0.3)
+        cop = c[[0, 2]] - Fc[[0, 2]] * h / max(Fc[1], 1e-6)
+        # whole-body angular momentum about the COM (pitch, roll) damped by moving the COP:
+        # ground moment about the COM = (cop - c) x F, so Ldot_z = dx Fy (+h Fx), Ldot_x = -dz Fy (-h Fz)
+        dcop = np.zeros(2)
+        if pr["am_gain"] > 0.0:
+            L = self._centroidal_am(F, v, c)
+            self._L = L
+            Ld = -pr["am_gain"] * L
+            fy = max(Fc[1], 1e-6)
+            dcop = np.array([Ld[2] / fy, -Ld[0] / fy])
+            cop = cop + dcop
+        sxz = np.array([soles[s][[0, 2]] for s in stance])
+        half = self.sole_half - pr["cop_margin"]
+        cop_c = np.clip(cop, sxz.min(0) - half, sxz.max(0) + half)
+        if np.any(cop_c != cop):  # the angular-momentum shift has priority over the COM force
+            Fc[[0, 2]] = (c[[0, 2]] - (cop_c - dcop)) * max(Fc[1], 1e-6) / h
+        # load split by the centre of pressure
+        if len(stance) == 2:
+            pr_, pl_ = soles["right"][[0, 2]], soles["left"][[0, 2]]
+            d = pr_ - pl_
+            alpha = float(np.clip(np.dot(cop_c - pl_, d) / max(np.dot(d, d), 1e-9), 0.0, 1.0))
+            shares = {"right": alpha, "left": 1.0 - alpha}
+        else:
+            shares = {stance[0]: 1.0}
+        # trunk orientation torque (pitch/roll only), damped with the trunk's angular velocity
+        mt = kin.mass[self.trunk_bodies]
+        wt = mt @ F.body_angular_velocities(v)[self.trunk_bodies] / mt.sum()
+        q_root = self._base_quat
+        q_tgt = ref.root_quat[i] if Rh is None else quat_mul(_mat_to_quat(Rh), ref.root_quat[i])
+        q_err = quat_mul(q_tgt, quat_conj(q_root))
+        T = pr["orient_kp"] * quat_to_rotvec(q_err) - pr["orient_kd"] * wt
+        T[1] = 0.0  # no pelvis yaw through the legs (walking: the yaw momentum below)
+        ax, org = F.dof_axes()
+        csub = F.subtree_com()
+        My = self._yaw_moment(F, v, c, ref, i) if pr["yaw_gain"] > 0.0 else 0.0
+        couple = Ty = None
+        if My != 0.0 and len(stance) == 2:
+            # double support: the yaw moment from a pair of opposite horizontal forces at the two soles,
+            # f at the right and -f at the left: ((p_r - p_l) x f)_y = My for f = My/|d|^2 (d_z, 0, -d_x)
+            d = soles["right"] - soles["left"]
+            d[1] = 0.0
+            couple = My / max(float(d @ d), 1e-4) * np.array([d[2], 0.0, -d[0]])
+        elif My != 0.0:
+            # single support: through the stance ankle, which MASS's muscles turn about its long axis
+            # with only 5-20 N·m (measured), so capped
+            cap = pr["yaw_max_nm_per_kg"] * m
+            Ty = np.array([0.0, float(np.clip(My, -cap, cap)), 0.0])
+        for s in stance:
+            share = shares[s]
+            Fi = share * Fc
+            dofs = self.leg_dofs[s]
+            # foot-rooted COM Jacobian: joint moves everything outside its child subtree
+            bchild = self.dof_body[dofs]
+            msub = kin.sub_mass[bchild]
+            mup = m - msub
+            cup = (m * c - msub[:, None] * csub[bchild]) / mup[:, None]
+            Jf = -(mup[:, None] / m) * cross3(ax[6 + dofs], cup - org[6 + dofs])
+            t_leg = Jf @ Fi
+            # pelvis torque through this hip (hip torque acts on the pelvis with opposite sign)
+            hs = self.hip_dofs[s]
+            t_leg[:3] += -(ax[hs] @ (share * T))
+            if Ty is not None:  # a world yaw torque on the body through the whole chain, foot to pelvis
+                t_leg += -(ax[6 + dofs] @ Ty)
+            # clamp the ankle torque so its centre of pressure stays on the sole
+            t_leg[-3:] = self._clamp_ankle(F, s, t_leg[-3:], Fi, soles[s], dcop)
+            tau[dofs] += t_leg
+            if couple is not None:
+                # ground force +-couple at this sole: the leg pushes its sole the other way (pelvis-rooted
+                # sole Jacobian: hip flexion/extension and ab/adduction make the yaw moment, not the ankle)
+                g = couple if s == "right" else -couple
+                tau[dofs] += cross3(ax[6 + dofs], soles[s] - org[6 + dofs]) @ (-g)
+        self.last = dict(cop=cop_c, F=Fc, shares=shares, com=c, com_tgt=c_tgt, dcop=dcop, L=getattr(self, "_L", None))
+        return tau
+
+    def _heading_rotation(self, ref, i) -> np.ndarray:
+        """Rotation about +Y by the pelvis heading minus the clip's: the clip's COM offsets, velocities
+        and orientations, turned by it, are asked of the character in its own heading (a walk may turn)."""
+        return _rot_y(_heading(quat_to_mat(self._base_quat)) - _heading(quat_to_mat(ref.root_quat[i])))
+
+    def _yaw_moment(self, F, v, c, ref, i) -> float:
+        """World yaw moment (N·m) that brings the whole-body yaw momentum about the COM to the clip's:
+        dL_ref/dt + yaw_gain (L_ref - L). Mocap walking swings L_y by +-1.4 N·m·s every step (MASS's
+        walk); left alone, the character's went the other way and spun it about the stance foot."""
+        Lr = self._ref_yaw_momentum
+        dLr = (Lr(ref, min(i + 1, ref.n - 1)) - Lr(ref, max(i - 1, 0))) * ref.hz / 2.0
+        return self.params["yaw_gain"] * (Lr(ref, i) - float(self._centroidal_am(F, v, c)[1])) + dLr
+
+    def _ref_yaw_momentum(self, ref, i) -> float:
+        """The clip's whole-body angular momentum about its COM, vertical component (N·m·s)."""
+        cache = getattr(ref, "_Ly", None)
+        if cache is None:
+            cache = ref._Ly = {}
+        if i not in cache:
+            ip, inx = max(i - 1, 0), min(i + 1, ref.n - 1)
+            dq = quat_mul(ref.root_quat[inx], quat_conj(ref.root_quat[ip]))
+            w_root = quat_to_rotvec(dq) * ref.hz / max(inx - ip, 1)
+            jw = [ref.w_sph[i][k] if is_s else np.array([ref.w_rev[i, k]]) for is_s, k in ref._order]
+            vr = np.concatenate([ref.root_vel[i], w_root] + [np.atleast_1d(x) for x in jw])
+            Fr = self.kin.fk(ref.root_pos[i], ref.root_quat[i], ref.joint_list(i))
+            cache[i] = float(Fr.momentum(vr, Fr.com_total)[0][1])
+        return cache[i]
+
+    def _support(self, F, ref, i, stance):
+        """({side: sole centre}, actual support point, the clip's support point) for the stance feet:
+        the sole of the one stance foot or the midpoint of both (zeros when none)."""
+        soles = {s: F.pos[self.foot_body[s]] + F.R[self.foot_body[s]] @ self.sole_point for s in ("right", "left")}
+        if len(stance) == 2:
+            return soles, 0.5 * (soles["right"] + soles["left"]), 0.5 * (ref.soles[i, 0] + ref.soles[i, 1])
+        if stance:
+            si = 0 if stance[0] == "right" else 1
+            return soles, soles[stance[0]], ref.soles[i, si]
+        return soles, np.zeros(3), np.zeros(3)
+
+    def _centroidal_am(self, F, v, c) -> np.ndarray:
+        """Whole-body angular momentum about the COM (world), N·m·s."""
+        return F.momentum(v, c)[0]
+
+    def _clamp_ankle(self, F, side, t_local, Fi, sole, dcop=None) -> np.ndarray:
+        b = self.foot_body[side]
+        R = F.R[b]
+        tw = R @ t_local  # world torque the ankle applies to the foot
+        o = F.pos[b]
+        fy = max(Fi[1], 1e-6)
+        hgt = o[1] - sole[1]  # ankle height above the sole
+        # ground moment about the ankle must cancel: tw = -(cop - o) x Fi
+        dx = -(tw[2] + hgt * Fi[0]) / fy
+        dz = (tw[0] - hgt * Fi[2]) / fy
+        if dcop is not None:
+            dx += dcop[0]
+            dz += dcop[1]
+        # sole rectangle relative to the ankle (world-aligned approx.)
+        cx = sole[0] - o[0]
+        cz = sole[2] - o[2]
+        m = self.params["cop_margin"]
+        sh = self.sole_half
+        dx_c = np.clip(dx, cx - sh[0] + m, cx + sh[0] - m)
+        dz_c = np.clip(dz, cz - sh[1] + m, cz + sh[1] - m)
+        tw = tw.copy()
+        tw[2] = -(dx_c * fy + hgt * Fi[0])
+        tw[0] = dz_c * fy + hgt * Fi[2]
+        return R.T @ tw
