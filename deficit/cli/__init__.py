@@ -12,14 +12,17 @@ app = typer.Typer(
 
 
 def _mount() -> None:
+    from . import bench as bench_cli
     from . import model as model_cli
+    from . import policy as policy_cli
     from . import run as run_cli
+    from . import train as train_cli
 
     app.add_typer(model_cli.app, name="model")
     app.command("run")(run_cli.run)
-    app.command("train")(run_cli.train)
-    app.add_typer(run_cli.policy_app, name="policy")
-    app.add_typer(run_cli.bench_app, name="bench")
+    app.command("train")(train_cli.train)
+    app.add_typer(policy_cli.policy_app, name="policy")
+    app.add_typer(bench_cli.bench_app, name="bench")
     try:  # sub-apps of other modules (motion, sweep, report), mounted when present
         from . import motion as motion_cli
 

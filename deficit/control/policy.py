@@ -34,10 +34,10 @@ from typing import Any
 import numpy as np
 
 from ..model import Character, asset_path
+from ..motion.builtins import BUILTIN_NAMES as BUILTIN_MOTIONS  # the one list of built-in clips
 from .registry import PolicyError, layer_class, make_coordinator, make_layer
 
 FORMAT_VERSION = 2
-BUILTIN_MOTIONS = ("walk", "balance", "jumping_jack")
 
 
 @dataclass

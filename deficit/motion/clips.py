@@ -15,13 +15,11 @@ import os
 
 import numpy as np
 
+from .builtins import BUILTIN_NAMES, MOTIONS_DIR
 from .bvh.data import BVHError
 from .bvh.parse import read_bvh
 from .presets import is_humanoid_skeleton, load_mapping_yaml
 from .trajectory import ReferenceTrajectory
-
-BUILTIN_NAMES = ("walk", "balance", "jumping_jack")
-MOTIONS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "assets", "motions")
 
 
 class MotionError(ValueError):
