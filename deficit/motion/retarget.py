@@ -260,7 +260,7 @@ def retarget(bvh: Bvh, preset: str | None = None, mapping: dict[str, str] | None
     q = kinematic_quality(traj, contacts)
     tgt_feet = {f: pts[f].mean(axis=1) for f in FEET}
     arrays = [traj.root_pos, traj.root_quat] + list(traj.joint_q.values())
-    if not all(np.isfinite(a).all() for a in arrays):  # cannot happen for files bvh.py accepts: say so if it does
+    if not all(np.isfinite(a).all() for a in arrays):  # cannot happen for files bvh/parse.py accepts: say so if it does
         raise MappingError(f"{where}: retargeting gave non-finite values (degenerate rest pose?); "
                            "check the mapping and the OFFSETs")
     res = RetargetResult(
