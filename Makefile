@@ -30,5 +30,6 @@ clean:
 	rm -rf $(VENV) build *.egg-info
 
 .PHONY: reproduce-thesis
-reproduce-thesis:
-	$(BIN)/python -m deficit.thesis --out results/thesis --workers 2
+reproduce-thesis:  # the sweeps and comparison.json (experiments), then the page (report)
+	$(BIN)/python -m deficit.experiments.thesis --out results/thesis --workers 2
+	$(BIN)/python -m deficit.report.thesis --out results/thesis

@@ -7,7 +7,9 @@ Stages, lowest first (README "Architecture"; `_quiet` silences PyBullet's C outp
     engine     the PyBullet world with the muscles in the loop (MuscleSim)
     motion     clips: BVH, retargeting, presets, trajectories
     control    trajectory layers, coordinators, policies (checkpoint I/O), training
-    ...        everything above (simulation, sweeps, report, CLI) may import any of these
+    sim        one episode: the loop, its records (EpisodeConfig/Result)
+    experiments  configs, plans, the tolerance rule, executors, results directories, sweeps, thesis
+    ...        everything above (report, bench, CLI) may import any of these
 
 Imports are read with `ast` (lazy imports inside functions count: they are dependencies too).
 """
@@ -18,7 +20,7 @@ from collections import defaultdict
 from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "deficit"
-LOWER_STAGES = ("_quiet", "skeleton", "muscles", "model", "engine", "motion", "control")
+LOWER_STAGES = ("_quiet", "skeleton", "muscles", "model", "engine", "motion", "control", "sim", "experiments")
 
 
 def _modules() -> dict[str, Path]:
@@ -73,6 +75,8 @@ def test_the_import_reader_sees_imports():
     graph = _package_graph()
     assert "skeleton" in graph["muscles"], dict(graph["muscles"])
     assert "muscles" in graph["model"], dict(graph["model"])
+    assert "sim" in graph["experiments"], dict(graph["experiments"])
+    assert "experiments" in graph["report"], dict(graph["report"])
 
 
 def test_no_import_cycles_between_packages():

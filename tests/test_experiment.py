@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from deficit.experiment import (
+from deficit.experiments.config import (
     DEFAULT_LEVELS,
     ExperimentError,
     apply_overrides,
@@ -26,7 +26,7 @@ def test_example_yaml_is_valid_and_expands():
     assert exp.motion_value(exp.motions[0], "side") == ["both"]
     assert exp.motion_value(bal, "groups") == ["hip_abductors", "plantar_flexors", "leg"]
     from deficit.model import load_character
-    from deficit.sweep import expand
+    from deficit.experiments.plan import expand
 
     plan = expand(exp, load_character(exp.model))
     # walk 2 groups x 1 side, balance 3 x 2 sides, jumping jack 4 x 1; 5 levels x 3 seeds
@@ -148,9 +148,10 @@ def test_options_are_the_ones_the_simulation_reads():
     accepts a valid value of each (an option added there must be added here, or it is refused)."""
     import re
 
-    from deficit.experiment import EPISODE_OPTIONS, check_options
+    from deficit.experiments.config import EPISODE_OPTIONS, check_options
 
-    src = (ROOT / "deficit" / "sim.py").read_text() + (ROOT / "deficit" / "control" / "policy.py").read_text()
+    src = "".join(f.read_text() for f in sorted((ROOT / "deficit" / "sim").glob("*.py")))
+    src += (ROOT / "deficit" / "control" / "policy.py").read_text()
     read = set(re.findall(r"options\.get\(\"(\w+)\"", src))
     assert read and read == set(EPISODE_OPTIONS), read ^ set(EPISODE_OPTIONS)
     good = {"sim_hz": 600, "coordinator": "network", "layer": "whole_body", "activation_dynamics": "first_order",
@@ -170,7 +171,7 @@ def test_levels_normalized():
 
 
 def test_builtin_motion_names_match_the_motion_package():
-    from deficit.experiment import BUILTIN_MOTIONS_FALLBACK
+    from deficit.experiments.config import BUILTIN_MOTIONS_FALLBACK
     from deficit.motion.clips import BUILTIN_NAMES
 
     assert tuple(BUILTIN_NAMES) == BUILTIN_MOTIONS_FALLBACK

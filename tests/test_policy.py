@@ -162,7 +162,7 @@ def test_sweep_default_policy_files_by_content(tmp_path):
     """The sweep's record of the files an episode reads: a user walk.bvh reads no shipped policy and
     no DeepMimic TF checkpoint; the built-in walk reads both."""
     from deficit.motion.clips import builtin_path
-    from deficit.sweep import _default_policy_files
+    from deficit.experiments.provenance import default_policy_files as _default_policy_files
 
     user = _altered_copy(builtin_path("balance"), tmp_path / "walk.bvh")
     assert _default_policy_files(str(user), tmp_path) == []
@@ -183,7 +183,7 @@ def test_sweep_takes_a_mass_clip_name(tmp_path):
     """`deficit sweep --model mass:DIR --motion kick` was refused ("neither a built-in motion nor a
     clip file") although `deficit run` takes it; the model's own clips are valid names, others are
     still refused by name."""
-    from deficit.experiment import ExperimentError, apply_overrides, load_experiment
+    from deficit.experiments.config import ExperimentError, apply_overrides, load_experiment
 
     exp = apply_overrides(None, motions=["kick"], model=f"mass:{REF}", groups=["gluteus_medius"])
     assert [m.motion for m in exp.motions] == ["kick"]
@@ -199,9 +199,9 @@ def test_sweep_takes_a_mass_clip_name(tmp_path):
 @needs_mass
 def test_sweep_plan_and_preflight_take_a_mass_clip_name():
     """What the sweep does before its first episode, with the real MASS character."""
-    from deficit.experiment import apply_overrides
+    from deficit.experiments.config import apply_overrides
     from deficit.model import load_character
-    from deficit.sweep import expand, preflight
+    from deficit.experiments.plan import expand, preflight
 
     mass = load_character(f"mass:{REF}")
     plan = expand(apply_overrides(None, motions=["kick"], model=f"mass:{REF}", groups=["gluteus_medius"],

@@ -20,21 +20,18 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from deficit.experiment import apply_overrides
+from deficit.experiments.config import apply_overrides
+from deficit.experiments.errors import SweepError, UnknownNameError
+from deficit.experiments.fileio import read_traces
+from deficit.experiments.plan import expand
+from deficit.experiments.store import consolidate
+from deficit.experiments.sweep import run_sweep
+from deficit.experiments.tolerance import tolerance_table
 from deficit.sim.records import (
     EpisodeConfig,
     EpisodeResult,
     EpisodeTraces,
     episode_columns,
-    read_traces,
-)
-from deficit.sweep import (
-    SweepError,
-    UnknownNameError,
-    consolidate,
-    expand,
-    run_sweep,
-    tolerance_table,
 )
 
 HERE = Path(__file__).resolve().parent
@@ -151,7 +148,7 @@ def make_exp(**kw):
 def reference(exp) -> pd.DataFrame:
     """The episodes table of `exp` computed in this process, one episode after another."""
     from deficit.sim.records import result_to_row, rows_to_frame
-    from deficit.sweep import execute_episode
+    from deficit.experiments.executors import execute_episode
 
     plan = expand(exp, FakeCharacter())
     rows = [result_to_row(execute_episode(fake_episode, c, True, plan.groups_full)[0], plan.groups)
@@ -627,8 +624,9 @@ def _expected_tolerance(rows, levels, n_seeds):
 def test_one_tolerance_rule_for_sweep_report_and_thesis():
     """tolerance.csv, the report's recomputed table and the thesis comparison agree on a random
     corpus of outcomes with errors (no outcome), divergences (failures) and missing episodes."""
-    from deficit.report.tables import baseline_failures, compute_tolerance
-    from deficit.thesis import tolerance as thesis_tolerance
+    from deficit.experiments.tolerance import baseline_failures
+    from deficit.report.tables import compute_tolerance
+    from deficit.experiments.thesis import tolerance as thesis_tolerance
 
     rng = np.random.default_rng(7)
     n_err = 0
@@ -727,7 +725,7 @@ def test_invalid_parts_and_traces_are_set_aside_and_rerun(tmp_path):
     assert len(list(rej.glob(f"{done[4]}.*.parquet"))) == 1  # the trace of a part that names another id
     pd.testing.assert_frame_equal(numbers(s.episodes), numbers(reference(exp)))
     # every stored trace is the one its row names
-    from deficit.sim.records import sha256_file
+    from deficit.experiments.provenance import sha256_file
 
     for eid, sha in zip(s.episodes.episode_id, s.episodes.trace_sha256):
         assert sha256_file(traces / f"{eid}.parquet") == sha

@@ -1,4 +1,4 @@
-"""`make reproduce-thesis` (deficit/thesis.py): the thesis's numbers it carries, the experiments it
+"""`make reproduce-thesis` (deficit/experiments/thesis.py, the page deficit/report/thesis.py): the thesis's numbers it carries, the experiments it
 runs, and the comparison logic, on synthetic results and on a whole run with a fake episode
 function (seconds, no physics) (issue 13: thesis.py had no test).
 """
@@ -13,14 +13,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from deficit import thesis as T
-from deficit.experiment import load_experiment
+from deficit.experiments import thesis as T
+from deficit.report import thesis as TR
+from deficit.experiments.config import load_experiment
 from deficit.sim.records import EpisodeConfig, EpisodeResult, EpisodeTraces
 
 THESIS_TEXT = Path(__file__).resolve().parents[2] / "shared" / "seeds" / "castillo_2023_thesis.txt"
 
 # What Castillo 2023 reports, read off the thesis text (chapter IV) for this test, independently of
-# deficit/thesis.py: experiment -> (tolerated, first failing, section, the sentence it rests on).
+# deficit/experiments/thesis.py: experiment -> (tolerated, first failing, section, the sentence it rests on).
 # Levels are the thesis's 20% steps; "tolerated" is the lowest level completed with all higher ones.
 READ_OFF = {
     "walk_each:gluteus_medius": (0.6, 0.4, "4.3", "most sensitive in the Gluteus Medius and the Plantar Flexors. "
@@ -203,7 +204,7 @@ def test_compare_against_the_thesis(synthetic):
 
 def test_side_by_side_html(synthetic):
     table = T.compare(synthetic)
-    h = T.comparison_html(table)
+    h = TR.comparison_html(table)
     rows = re.findall(r"<tr><td>([\d.]+)</td>.*?</tr>", h, flags=re.S)
     assert len(rows) == len(T.THESIS) and rows[0] == "4.3"
     assert h.count("<b>differ</b>") == 3 and h.count(">not run<") == 2 and h.count(">agree<") == 6
@@ -217,19 +218,19 @@ def test_side_by_side_html(synthetic):
 
 def test_literature_checks(synthetic):
     table = T.compare(synthetic)
-    h = T.literature_html(table, synthetic)
+    h = TR.literature_html(table, synthetic)
     # sensitive groups (plantar flexors 80%, gluteus medius 60%) vs robust ones (gluteus maximus 20%,
     # quadriceps not run, hamstrings 100%): not consistent
     assert "Ranking <b>not consistent</b>" in h
     for e in table:
         if e["experiment"] == "walk_each:hamstrings":
             e["ours_tolerated"] = 0.2
-    assert "Ranking consistent" in T.literature_html(table, synthetic)
+    assert "Ranking consistent" in TR.literature_html(table, synthetic)
     assert "Kendall" in h and "deficit: not run" in h  # no balance_hip_abductors results
     assert "deficit gives 80% as its first failing level" in h
     _write(synthetic, "balance_hip_abductors", _rows({1.0: [True, True], 0.6: [True, True], 0.4: [True, True],
                                                       0.2: [True, False]}, clip=327), "balance")
-    h = T.literature_html(table, synthetic)
+    h = TR.literature_html(table, synthetic)
     assert "tolerated 40%, first failing 20%; at 40% (closest to the 52% nerve-block reduction) 2/2" in h
     assert "consistent with Kendall" in h
 
@@ -269,7 +270,7 @@ def fake_thesis_episode(config: EpisodeConfig, *, traces: bool = True) -> Episod
 
 
 def _fake_sweeps(monkeypatch):
-    import deficit.sweep as sweep
+    import deficit.experiments.sweep as sweep
 
     real = sweep.run_sweep
     monkeypatch.setattr(sweep, "run_sweep", lambda exp, out, **kw: real(
@@ -295,7 +296,7 @@ def _check_comparison(table: dict, run: set[str]) -> None:
 def test_reproduce_sweeps_compares_and_reports(tmp_path, monkeypatch):
     """`reproduce` on three of the experiments with a fake episode function (1 seed; the report builder
     stubbed: its own tests are in test_report.py): each is swept into OUT/<name>, merged into OUT/all,
-    compared (comparison.json) and handed to the report, side-by-side table first."""
+    compared (comparison.json); the page (deficit.report.thesis) reads them, side-by-side table first."""
     import deficit.report.html as report_html
 
     _fake_sweeps(monkeypatch)
@@ -310,6 +311,8 @@ def test_reproduce_sweeps_compares_and_reports(tmp_path, monkeypatch):
     run = {"walk_each", "balance_right_leg", "jumping_jack_jump"}
     out = tmp_path / "thesis"
     res = T.reproduce(out, workers=1, seeds=1, only=sorted(run), progress=False)
+    assert res["results"] == str(out / "all") and not built  # the experiments build no page
+    TR.main(["--out", str(out)])
     table = {e["experiment"]: e for e in res["comparison"]}
     _check_comparison(table, run)
     assert not table["walk_each:plantar_flexors"]["agree"] and not table["walk_each:quadriceps"]["agree"]
@@ -319,7 +322,7 @@ def test_reproduce_sweeps_compares_and_reports(tmp_path, monkeypatch):
     assert len(merged) == 5 * (6 + 1 + 1) and set(merged.motion) == {"walk", "balance", "jumping_jack"}
     assert len(list((out / "all" / "traces").glob("*.parquet"))) == len(merged)
     ((results_dir, page, sections),) = built
-    assert results_dir == out / "all" and page == out / "report.html" == Path(res["report"])
+    assert results_dir == out / "all" and page == out / "report.html"
     assert [title for title, _ in sections] == ["Castillo 2023 side by side", "Literature"]
     assert "6 of 8 experiments agree with the thesis on both levels." in sections[0][1]
 
@@ -332,8 +335,9 @@ def test_reproduce_every_experiment_with_the_real_report(tmp_path, monkeypatch):
     res = T.reproduce(tmp_path / "thesis", workers=1, seeds=1, progress=False)
     table = {e["experiment"]: e for e in res["comparison"]}
     _check_comparison(table, set(THESIS_MUSCLES))
+    page = TR.build_thesis_report(tmp_path / "thesis", res["comparison"])
     assert sum(bool(e["agree"]) for e in table.values()) == 9
     assert len(pd.read_parquet(tmp_path / "thesis" / "all" / "episodes.parquet")) == 5 * (6 + 1 + 3 + 2)
-    html = Path(res["report"]).read_text(encoding="utf-8")
+    html = Path(page).read_text(encoding="utf-8")
     assert html.index("Castillo 2023 side by side") < html.index("Literature")
     assert "9 of 11 experiments agree with the thesis on both levels." in html

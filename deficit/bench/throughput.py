@@ -23,7 +23,7 @@ from typing import Any, Callable, Sequence
 
 
 def _one_run(plan, n: int, episode_fn, character) -> dict[str, Any]:
-    from deficit.sweep import run_sweep
+    from deficit.experiments.sweep import run_sweep
 
     with tempfile.TemporaryDirectory(prefix=f"deficit-bench-{n}w-") as tmp:
         cpu0 = _children_cpu_s()
@@ -84,8 +84,8 @@ def bench_sweep(
     "speedup_at_full_cpu_share": n_hi/n_lo x the ratio of an episode's CPU cost}. A run has
     episodes_per_min, steady_episodes_per_min, sim_s_per_wall_s(_per_worker), startup_s,
     worker_cpu_share, episode_cpu_s_median, ..."""
-    from deficit.experiment import apply_overrides
-    from deficit.sweep import expand, load_character
+    from deficit.experiments.config import apply_overrides
+    from deficit.experiments.plan import expand, load_character
 
     if character is None:
         character = load_character("humanoid")

@@ -1,4 +1,4 @@
-"""`deficit sweep`: a thin typer wrapper around deficit.sweep.run_sweep.
+"""`deficit sweep`: a thin typer wrapper around deficit.experiments.sweep.run_sweep.
 
 Mounted by the app as `app.command("sweep")(sweep)`. The hidden options --episode-fn and
 --character (MODULE:NAME) swap in another episode function / character factory: tests use them
@@ -16,7 +16,9 @@ import typer
 
 
 def _fmt_level(x) -> str:
-    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{float(x) * 100:.0f}%"
+    from deficit.experiments.tolerance import level_percent
+
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else level_percent(x)
 
 
 def _summary_title(summary) -> str:
@@ -78,9 +80,9 @@ def cap_workers(workers: int) -> tuple[int, str | None]:
 
 
 def _load_ref(ref: str):
-    from ..sweep import _resolve_ref
+    from deficit.experiments.executors import resolve_ref
 
-    return _resolve_ref(ref)
+    return resolve_ref(ref)
 
 
 def sweep(
@@ -118,8 +120,10 @@ def sweep(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    from ..experiment import ExperimentError, apply_overrides, load_experiment, parse_levels
-    from ..sweep import SweepError, expand, load_character, run_sweep
+    from deficit.experiments.config import ExperimentError, apply_overrides, load_experiment, parse_levels
+    from deficit.experiments.errors import SweepError
+    from deficit.experiments.plan import expand, load_character
+    from deficit.experiments.sweep import run_sweep
 
     err_console = Console(stderr=True)
     out_console = err_console if json_out else Console()

@@ -158,10 +158,10 @@ def render_report(results_dir: str | Path, out_html: str | Path | None = None,
             shown = r.drop(columns=KEY + ["seeds"]).rename(columns={
                 "baseline_mean": "mean at 100%", "rise": "rise", "rise_pct": "rise %",
                 "at_level": "at level", "weakened": "weakened"})
-            shown = shown.rename(columns={c: f"Δ {T.level_label(float(c[6:]))}"
+            shown = shown.rename(columns={c: f"Δ {T.level_percent(float(c[6:]))}"
                                           for c in shown.columns if c.startswith("delta_")})
             if "at level" in shown.columns:
-                shown["at level"] = shown["at level"].map(T.level_label)
+                shown["at level"] = shown["at level"].map(T.level_percent)
             experiments.append({
                 "id": P.slug(f"{motion}__{target}__{side}"),
                 "label": P.experiment_label(target, side, 200),
@@ -173,7 +173,7 @@ def render_report(results_dir: str | Path, out_html: str | Path | None = None,
             figures.append(cost)
         m_fail = failures[failures["motion"] == motion].drop(columns=["motion"])
         if len(m_fail):
-            m_fail = m_fail.assign(level=m_fail["level"].map(T.level_label))
+            m_fail = m_fail.assign(level=m_fail["level"].map(T.level_percent))
         motions.append({
             "name": motion, "id": P.slug(motion),
             "n_episodes": int((ep["motion"] == motion).sum()),
@@ -206,7 +206,7 @@ def render_report(results_dir: str | Path, out_html: str | Path | None = None,
         "n_planned": results.manifest.get("episodes") if isinstance(results.manifest.get("episodes"), int) else None,
         "n_experiments": len(tol),
         "seeds": sorted(int(s) for s in ep["seed"].unique()),
-        "levels": [T.level_label(lv) for lv in levels],
+        "levels": [T.level_percent(lv) for lv in levels],
         "tol_source": tol_source,
         "comp_unit": comp_unit,
         "extra_sections": [{"title": t, "id": f"extra-{i}", "html": Markup(h)}

@@ -24,7 +24,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from .load import Results, split_muscles  # noqa: E402
-from .tables import cycle_average, level_label, phase_wraps  # noqa: E402
+from .tables import cycle_average, level_percent, phase_wraps  # noqa: E402
 
 STYLE = {
     "font.size": 9, "axes.titlesize": 10, "axes.labelsize": 9, "legend.fontsize": 8,
@@ -101,7 +101,7 @@ def save(fig: Figure, out_dir: Path, name: str, title: str, caption: str, sectio
 def _strength_axis(ax, levels: list[float]) -> None:
     pct = [lv * 100 for lv in levels]
     ax.set_xticks(pct)
-    ax.set_xticklabels([level_label(lv) for lv in levels])
+    ax.set_xticklabels([level_percent(lv) for lv in levels])
     ax.set_xlim(max(pct) + 5, min(pct) - 5)  # strongest left
     ax.set_xlabel("strength (% of full f0)")
 
@@ -142,7 +142,7 @@ def success_heatmap(summary: pd.DataFrame, motion: str, levels: list[float], out
         ax = fig.add_subplot()
         cmap = colormaps["RdYlGn"].with_extremes(bad="#dddddd")
         im = ax.imshow(np.ma.masked_invalid(grid), cmap=cmap, vmin=0, vmax=1, aspect="auto")
-        ax.set_xticks(range(len(levels)), [level_label(lv) for lv in levels])
+        ax.set_xticks(range(len(levels)), [level_percent(lv) for lv in levels])
         ax.set_yticks(range(len(exps)), labels)
         ax.set_xlabel("strength (% of full f0)")
         for i in range(len(exps)):
@@ -318,7 +318,7 @@ def activation_traces(results: Results, motion: str, target: str, side: str,
                     continue
                 t, y = _decimate(tr["time_s"].to_numpy(), tr[m].to_numpy())
                 fell = not bool(row["success"])
-                text = f"{level_label(level)} {role}"
+                text = f"{level_percent(level)} {role}"
                 if fell and not pd.isna(row.get("fall_time_s")):
                     text += f" (fell at {row['fall_time_s']:.1f} s)"
                 elif fell:
@@ -369,11 +369,11 @@ def activation_traces(results: Results, motion: str, target: str, side: str,
                 if cyc is None or m not in cyc.columns:
                     continue
                 if level >= base_level - 1e-9:
-                    color, lw, text = BASELINE_COLOR, 1.8, f"{level_label(level)} baseline"
+                    color, lw, text = BASELINE_COLOR, 1.8, f"{level_percent(level)} baseline"
                     ax.fill_between(cyc["cycle_pct"], cyc[m] - cyc[f"{m}__std"],
                                     cyc[m] + cyc[f"{m}__std"], color=color, alpha=0.12, lw=0)
                 else:
-                    color, lw, text = cmap(0.15 + 0.7 * (i - 1) / max(1, n_weak - 1)), 1.3, level_label(level)
+                    color, lw, text = cmap(0.15 + 0.7 * (i - 1) / max(1, n_weak - 1)), 1.3, level_percent(level)
                 ax.plot(cyc["cycle_pct"], cyc[m], color=color, lw=lw, label=text)
             ax.set_title(f"{m}  —  {roles[m]}", color=FAILING_COLOR if roles[m] == "weakened" else "black",
                          loc="left")

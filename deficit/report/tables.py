@@ -13,7 +13,7 @@ Definitions used throughout:
   missing seeds could still change its outcome stops the walk; a row with any level missing
   episodes is marked incomplete. Episodes that ended in `error:*` (they raised, their worker
   died, they timed out) have no outcome: they count as missing, never as failures (the rule is
-  `deficit.sim.records.tolerance_walk`, the one the sweep's tolerance.csv uses).
+  `deficit.experiments.tolerance.tolerance_walk`, the one the sweep's tolerance.csv uses).
 - *Compensation* of a muscle at a level: its mean activation in the weakened episode minus its mean
   activation in the level-1.0 episode of the same motion and seed, both averaged over the time
   both episodes were alive (a fall shortens an episode; comparing over the common window keeps
@@ -28,32 +28,16 @@ from functools import lru_cache
 import numpy as np
 import pandas as pd
 
-from deficit.sim.records import SUCCESS_RULES, is_error_reason, level_verdict, tolerance_walk
+from deficit.experiments.tolerance import (  # the one tolerance rule and level names
+    SUCCESS_RULES, baseline_failures, level_key, level_percent, level_verdict, outcome_episodes, tolerance_walk,
+)
 from .load import KEY, LEVEL_DECIMALS, Results, split_muscles
-
-
-def level_key(level: float) -> str:
-    """Column suffix for a level: 1.0 -> '1.0', 0.8 -> '0.8', 0.25 -> '0.25'."""
-    text = f"{level:g}"
-    return text if "." in text else text + ".0"
-
-
-def level_label(level: float) -> str:
-    """Human label: 0.8 -> '80%'."""
-    return f"{level * 100:.0f}%"
 
 
 def _level_verdict(n_success: int, n_done: int, n_planned: int, rule: str) -> bool | None:
     """True/False once the level's outcome is decided under `rule`, None while unfinished seeds
-    could still change it (deficit.sim.records.level_verdict)."""
+    could still change it (deficit.experiments.tolerance.level_verdict)."""
     return level_verdict(n_success, n_done, n_planned, rule)
-
-
-def outcome_episodes(episodes: pd.DataFrame) -> pd.DataFrame:
-    """The episodes that have an outcome: without those that ended in `error:*`."""
-    if "fall_reason" not in episodes.columns or episodes.empty:
-        return episodes
-    return episodes[~episodes["fall_reason"].map(is_error_reason).astype(bool)]
 
 
 def compute_tolerance(
@@ -171,7 +155,7 @@ def tolerance_display(tol: pd.DataFrame, levels: list[float]) -> pd.DataFrame:
     """The tolerance table as strings for the page: one column per level 'frames (k/n)'."""
     def tolerated(row) -> str:
         if not pd.isna(row["tolerated_level"]):
-            return level_label(row["tolerated_level"])
+            return level_percent(row["tolerated_level"])
         undecided = bool(row["incomplete"]) and pd.isna(row["first_failing_level"])
         return "pending" if undecided else "none"
 
@@ -179,7 +163,7 @@ def tolerance_display(tol: pd.DataFrame, levels: list[float]) -> pd.DataFrame:
         "target": tol["target"].str.replace("+", " + ", regex=False),  # lets long sets wrap
         "side": tol["side"],
         "tolerated": [tolerated(r) for _, r in tol.iterrows()],
-        "first failing": tol["first_failing_level"].map(lambda v: "—" if pd.isna(v) else level_label(v)),
+        "first failing": tol["first_failing_level"].map(lambda v: "—" if pd.isna(v) else level_percent(v)),
     })
     for level in levels:
         key = level_key(level)
@@ -196,7 +180,7 @@ def tolerance_display(tol: pd.DataFrame, levels: list[float]) -> pd.DataFrame:
                 left = 0 if n is None or pd.isna(n) or pd.isna(seeds) else int(seeds) - int(n)
                 left_txt = f" +{left}" if left > 0 else ""  # seeds still to run
                 cells.append(f"{frames:.0f} ({k_txt}{n_txt}{left_txt})")
-        out[level_label(level)] = cells
+        out[level_percent(level)] = cells
     out["note"] = tol["incomplete"].map(lambda v: "incomplete" if bool(v) else "")
     return out
 
@@ -248,28 +232,6 @@ def failure_table(episodes: pd.DataFrame) -> pd.DataFrame:
             "mean_fall_time_s": pd.to_numeric(grp["fall_time_s"], errors="coerce").mean(),
         })
     return pd.DataFrame(rows).sort_values(KEY + ["level"], ascending=[True, True, True, False])
-
-
-def baseline_failures(episodes: pd.DataFrame) -> list[str]:
-    """One warning per experiment whose full-strength (100 %) episodes did not all succeed: there the
-    motion fails without any deficit, so its tolerated level measures the controller, not the
-    weakness (e.g. the Lee 2019 walk over a 20 s episode)."""
-    out = []
-    episodes = outcome_episodes(episodes)  # an error is no outcome: it does not fail the baseline
-    full = episodes[np.isclose(episodes["level"], 1.0)]
-    for key, grp in full.groupby(KEY):
-        ok = int(grp["success"].astype(bool).sum())
-        if ok < len(grp):
-            reasons = grp.loc[~grp["success"].astype(bool), "fall_reason"].replace("", "not achieved")
-            frames = pd.to_numeric(grp["survived_frames"], errors="coerce").dropna()
-            clip = pd.to_numeric(grp["clip_frames"], errors="coerce").dropna()
-            alive = (f"; survived {int(frames.min())}-{int(frames.max())} of {int(clip.max())} frames"
-                     if len(frames) and len(clip) else "")
-            why = ", ".join(sorted(set(map(str, reasons))))
-            out.append(f"{' / '.join(map(str, key))}: fails at 100 % strength in {len(grp) - ok} of {len(grp)} "
-                       f"seeds ({why}{alive}): the motion fails without any deficit, so its tolerated level "
-                       f"says nothing about the weakness; shorten the episode or fix the baseline first")
-    return out
 
 
 # ---------------------------------------------------------------- compensation

@@ -1,12 +1,9 @@
-"""Episode data types, the result schema, and crash-safe file writes.
+"""Episode data types and the result schema.
 
 `EpisodeConfig` is everything one episode needs; `deficit.sim.episode.run_episode(config)` returns an
 `EpisodeResult`. The sweep turns each result into one row of `episodes.parquet`/`episodes.csv`
-(`result_to_row`) and one `traces/<episode_id>.parquet` file (`write_traces`).
-
-Every file is written through `atomic_write_bytes` (temporary file in the same directory, fsync,
-`os.replace`), so a reader sees either the old complete file or the new complete file, never a
-partial one — also after SIGKILL. Temporary files start with "." and are never read.
+(`result_to_row`) and one `traces/<episode_id>.parquet` file (deficit.experiments.fileio, which
+also writes every file crash-safely); the tolerance rule is deficit.experiments.tolerance.
 
 Result schema — Version History
     1  first version: the columns in `EPISODE_COLUMNS` plus `act_mean__<group>` and
@@ -20,27 +17,15 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import io
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
 RESULT_SCHEMA_VERSION = 1
 
-
-def _file_mode() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-FILE_MODE = _file_mode()  # what open() would give; mkstemp alone would make files 0600
 
 SIDES = ("left", "right", "both")
 
@@ -79,61 +64,7 @@ TOGETHER_SEPARATOR = "+"  # in the `target` label of muscles weakened together
 
 # Fall reasons the sweep itself assigns (the simulation assigns the others).
 REASON_DIVERGED = "diverged"
-REASON_ERROR_PREFIX = "error:"
-
-
-def is_error_reason(reason: Any) -> bool:
-    """True for 'error:*' fall reasons: the episode did not run to an outcome (it raised, its
-    worker died, it timed out). Such an episode is not a failure of the motion: it is left out of
-    tolerance tables (its row is incomplete) and rerun when the sweep resumes. 'diverged' is an
-    outcome (the simulation blew up) and stays a failure."""
-    return isinstance(reason, str) and reason.startswith(REASON_ERROR_PREFIX)
-
-
-# --------------------------------------------------------------------------------------------
-# The tolerance rule (one implementation: the sweep's tolerance.csv, the report and the thesis
-# comparison all call it)
-
-SUCCESS_RULES = ("majority", "all", "any")
-
-
-def level_verdict(n_success: int, n_done: int, n_planned: int, rule: str = "all") -> bool | None:
-    """True/False once a level's outcome is decided under `rule` ("all" seeds succeed, the
-    default and the sweep's; "majority"; "any"), None while unfinished seeds could still change
-    it. n_done counts episodes with an outcome (errored episodes are not done)."""
-    n_planned = max(n_planned, n_done)
-    best, worst = n_success + (n_planned - n_done), n_success  # remaining seeds all pass / fail
-    if rule == "all":
-        ok = lambda k: k == n_planned  # noqa: E731
-    elif rule == "majority":
-        ok = lambda k: 2 * k > n_planned  # noqa: E731
-    elif rule == "any":
-        ok = lambda k: k > 0  # noqa: E731
-    else:
-        raise ValueError(f"unknown success rule {rule!r}; use one of {SUCCESS_RULES}")
-    if ok(worst):
-        return True
-    if not ok(best):
-        return False
-    return None
-
-
-def tolerance_walk(per_level: Iterable[tuple[float, int, int, int]], rule: str = "all") -> tuple[float, float]:
-    """(tolerated level, first failing level) from (level, n_success, n_done, n_planned) per level.
-
-    Going down from the strongest level: a decided success extends the tolerated run, a decided
-    failure is the first failing level and ends the walk, an undecided level (seeds still to run,
-    or errored) ends it with both levels provisional. NaN where there is none."""
-    tolerated = failing = math.nan
-    for level, n_success, n_done, n_planned in sorted(per_level, key=lambda t: -t[0]):
-        verdict = level_verdict(n_success, n_done, n_planned, rule) if n_done or n_planned else None
-        if verdict is True:
-            tolerated = level
-            continue
-        if verdict is False:
-            failing = level
-        break
-    return tolerated, failing
+REASON_ERROR_PREFIX = "error:"  # no outcome: see deficit.experiments.tolerance.is_error_reason
 
 
 # --------------------------------------------------------------------------------------------
@@ -170,7 +101,7 @@ class EpisodeConfig:
                        imported model ("model"). In the episode id these replace the path
                        strings, so moving the data keeps the ids and editing a file changes them.
                        Empty (built-in names, no policy file): the id is the historical one. The
-                       sweep fills it (deficit.sweep.expand).
+                       sweep fills it (deficit.experiments.plan.expand).
     """
 
     motion: str = "walk"
@@ -466,120 +397,3 @@ def rows_to_frame(rows: Sequence[Mapping[str, Any]], groups: Iterable[str]):
         if c not in INT_COLUMNS and c not in BOOL_COLUMNS and c not in STR_COLUMNS:
             df[c] = df[c].astype("float64")
     return df
-
-
-# --------------------------------------------------------------------------------------------
-# Atomic writes
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write `data` to `path` so that no reader ever sees a partial file.
-
-    The temporary file lives in the same directory (os.replace is atomic only within one file
-    system) and starts with "." so directory scans skip it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            os.fchmod(f.fileno(), FILE_MODE)
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    atomic_write_bytes(path, text.encode("utf-8"))
-
-
-def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False, allow_nan=True, default=str) + "\n")
-
-
-def atomic_write_csv(path: str | os.PathLike, df) -> None:
-    atomic_write_text(path, df.to_csv(index=False, na_rep="NaN"))
-
-
-def atomic_write_parquet(path: str | os.PathLike, table_or_df) -> str:
-    """Write a parquet file atomically; returns the sha256 of the bytes written."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    table = table_or_df
-    if not isinstance(table, pa.Table):
-        table = pa.Table.from_pandas(table_or_df, preserve_index=False)
-    buf = io.BytesIO()
-    pq.write_table(table, buf)
-    data = buf.getvalue()
-    atomic_write_bytes(path, data)
-    return hashlib.sha256(data).hexdigest()
-
-
-def remove_temp_files(directory: str | os.PathLike) -> int:
-    """Delete temporary files left by a killed writer; returns how many."""
-    n = 0
-    d = Path(directory)
-    if not d.is_dir():
-        return 0
-    for p in d.iterdir():
-        if p.name.startswith(".") and p.name.endswith(".tmp") and p.is_file():
-            p.unlink(missing_ok=True)
-            n += 1
-    return n
-
-
-# --------------------------------------------------------------------------------------------
-# Traces
-
-
-def traces_table(traces: EpisodeTraces, episode_id: str = ""):
-    """pyarrow Table: time_s, phase, then one float32 column per muscle."""
-    import pyarrow as pa
-
-    arrays = [pa.array(traces.time_s, pa.float64()), pa.array(traces.phase, pa.float64())]
-    names = ["time_s", "phase"]
-    for j, m in enumerate(traces.muscle_names):
-        if m in ("time_s", "phase"):
-            raise ValueError(f"traces: muscle named {m!r} clashes with a trace column")
-        arrays.append(pa.array(np.ascontiguousarray(traces.activations[:, j]), pa.float32()))
-        names.append(m)
-    meta = {b"deficit.episode_id": episode_id.encode(), b"deficit.schema": str(RESULT_SCHEMA_VERSION).encode()}
-    return pa.Table.from_arrays(arrays, names=names).replace_schema_metadata(meta)
-
-
-def write_traces(path: str | os.PathLike, traces: EpisodeTraces, episode_id: str = "") -> str:
-    """Write the trace file atomically; returns the sha256 of its bytes (stored with the row, so
-    that a trace deleted, truncated or replaced later is noticed)."""
-    return atomic_write_parquet(path, traces_table(traces, episode_id))
-
-
-def sha256_file(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def read_traces(path: str | os.PathLike) -> EpisodeTraces:
-    import pyarrow.parquet as pq
-
-    t = pq.read_table(path)
-    names = [n for n in t.column_names if n not in ("time_s", "phase")]
-    if names:
-        act = np.stack([t.column(n).to_numpy() for n in names], axis=1).astype(np.float32)
-    else:
-        act = np.zeros((t.num_rows, 0), np.float32)
-    return EpisodeTraces(
-        time_s=t.column("time_s").to_numpy(),
-        phase=t.column("phase").to_numpy(),
-        activations=act,
-        muscle_names=names,
-    )

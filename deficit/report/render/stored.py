@@ -36,7 +36,7 @@ def _read_json(path: Path):
 
 
 def _stored_rows(root: Path) -> dict[str, dict]:
-    from deficit.sweep import finished_rows
+    from deficit.experiments.layout import finished_rows
 
     rows = finished_rows(root)
     if not rows and (root / "episodes.csv").is_file():  # a directory copied without parquet
@@ -64,8 +64,8 @@ def _planned_configs(root: Path, warnings: list[str]) -> tuple[dict[str, Episode
     manifest = _read_json(root / "manifest.json")
     if isinstance(manifest, dict) and isinstance(manifest.get("config"), dict):
         try:
-            from deficit.experiment import Experiment
-            from deficit.sweep import expand
+            from deficit.experiments.config import Experiment
+            from deficit.experiments.plan import expand
 
             plan = expand(Experiment.model_validate(manifest["config"]))
             return {c.episode_id(): c for c in plan.configs}, "manifest.json"

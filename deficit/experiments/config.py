@@ -3,7 +3,7 @@
 A YAML file (see experiments/example.yaml) is validated by the pydantic models below; errors
 name the field path (`motions.1.levels.0: 1.2 is outside [0, 1]`). Command-line flags override
 the file (`apply_overrides`). Nothing here loads the character: group and muscle names are
-checked against it when the sweep is expanded (`deficit.sweep.expand`).
+checked against it when the sweep is expanded (`deficit.experiments.plan.expand`).
 
     name: thesis_walk             # optional label
     model: humanoid
@@ -31,8 +31,11 @@ from typing import Any, Iterable, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from deficit.control.registry import coordinator_kinds, layer_kinds, or_list
+from deficit.motion.builtins import BUILTIN_NAMES
+
 DEFAULT_LEVELS = (1.0, 0.8, 0.6, 0.4, 0.2)
-BUILTIN_MOTIONS_FALLBACK = ("walk", "balance", "jumping_jack")
+BUILTIN_MOTIONS_FALLBACK = BUILTIN_NAMES  # the one list (deficit.motion.builtins)
 CLIP_SUFFIXES = (".bvh", ".txt", ".json")
 
 Side = Literal["left", "right", "both"]
@@ -133,10 +136,11 @@ def _is_number(v: Any) -> bool:
 EPISODE_OPTIONS: dict[str, tuple[str, Any]] = {
     "sim_hz": ("a physics rate in Hz between {lo:g} and {hi:g} (null: the character's)",
                lambda v: v is None or (_is_number(v) and _sim_hz_range()[0] <= v <= _sim_hz_range()[1])),
-    "coordinator": ("static_optimization or network (null: the policy's)",
-                    lambda v: v is None or v in ("static_optimization", "network")),
-    "layer": ("deepmimic_walk, tracking or whole_body (null: the motion's)",
-              lambda v: v is None or v in ("deepmimic_walk", "tracking", "whole_body")),
+    # controller kinds: the registry's (deficit.control.registry)
+    "coordinator": (f"{or_list(coordinator_kinds())} (null: the policy's)",
+                    lambda v: v is None or v in coordinator_kinds()),
+    "layer": (f"{or_list(layer_kinds())} (null: the motion's)",
+              lambda v: v is None or v in layer_kinds()),
     "activation_dynamics": ("none or first_order", lambda v: v in ("none", "first_order")),
     "fatigue": ("true or false", lambda v: isinstance(v, bool)),
     "f0_scale": ("a finite number > 0", lambda v: _is_number(v) and v > 0),
@@ -425,7 +429,7 @@ def _model_clip(ref: str, model: str | None) -> bool:
     if not (model or "").startswith("mass:") or _looks_like_path(ref):
         return False
     try:
-        from .model.mass import resolve_paths as mass_paths
+        from deficit.model.mass.files import resolve_paths as mass_paths
 
         skeleton, _ = mass_paths(model[len("mass:"):])
     except (OSError, ValueError):

@@ -1,0 +1,270 @@
+"""Sweeps: run every planned episode not yet stored, storing each as it ends.
+
+    plan = expand(experiment, character)          # deficit.experiments.plan
+    summary = run_sweep(experiment, "results/x", workers=2)
+
+The flow: plan (expand) -> preflight -> results directory checked and locked (store) -> stored
+episodes verified (checks) -> the rest run by an executor (local processes or Dask) -> each
+result stored at once -> consolidated tables (tolerance: the one rule) -> SweepSummary.
+
+Resuming: an episode is done when its part file (or its episodes.parquet row) exists, agrees
+with plan.json and its trace has the sha256 recorded with it; a rerun of the same sweep runs only
+the missing ones. Stored episodes that fail these checks are moved to rejected/ (never deleted)
+and run again; episodes that ended in `error:*` (they raised, their worker died, they timed out)
+have no outcome: they are run again too, and until then they count in no tolerance row (the row
+is incomplete, the sweep not complete). A directory whose manifest has another fingerprint is
+refused. No plotting here.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from deficit import __version__
+from deficit.experiments.checks import verified_rows
+from deficit.experiments.config import Experiment
+from deficit.experiments.errors import SweepError
+from deficit.experiments.executors import DEFAULT_EPISODE_FN, episode_fn_ref, run_dask, run_local
+from deficit.experiments.fileio import atomic_write_json, remove_temp_files
+from deficit.experiments.layout import MANIFEST, PARTS_DIR, REJECTED_DIR, TRACES_DIR
+from deficit.experiments.plan import SweepPlan, expand, load_character, preflight
+from deficit.experiments.provenance import files_hashes, git_commit, utc_now
+from deficit.experiments.store import (
+    check_dir,
+    check_output_dir,
+    dir_lock,
+    prepare_dir,
+    record_error_history,
+    store_result,
+    write_tables,
+)
+from deficit.experiments.tolerance import baseline_failures, is_error_reason
+from deficit.sim.records import REASON_DIVERGED, REASON_ERROR_PREFIX
+
+__all__ = ["DEFAULT_EPISODE_FN", "CONSOLIDATE_EVERY_S", "SweepSummary", "run_sweep"]
+
+CONSOLIDATE_EVERY_S = 10.0  # s between consolidations while running (a report can read them)
+
+
+@dataclass
+class SweepSummary:
+    out_dir: Path
+    fingerprint: str
+    total: int
+    skipped: int  # already finished before this run
+    ran: int
+    failed: int  # episodes recorded as 'diverged' or 'error:*' in this run
+    interrupted: bool
+    wall_s: float
+    run_wall_s: float  # from all workers ready to the last result
+    sim_time_s: float  # simulated s of the episodes run now
+    episodes: Any = None  # DataFrame
+    tolerance: Any = None  # DataFrame
+    errors: list[tuple[str, str]] = field(default_factory=list)  # (episode_id, message)
+    warnings: list[str] = field(default_factory=list)  # e.g. model files changed since the first run
+    retried: int = 0  # episodes stored as error:* by an earlier run, run again now
+    rejected: list[tuple[str, str]] = field(default_factory=list)  # (episode_id, reason) set aside
+    errored: int = 0  # planned episodes whose stored result is error:* (no outcome) after this run
+    complete: bool = False  # every planned episode has an outcome (none missing, none error:*)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "out_dir": str(self.out_dir),
+            "fingerprint": self.fingerprint,
+            "complete": self.complete,
+            "total": self.total,
+            "skipped": self.skipped,
+            "ran": self.ran,
+            "failed": self.failed,
+            "retried": self.retried,
+            "errored": self.errored,
+            "rejected": [{"episode_id": e, "reason": r} for e, r in self.rejected],
+            "interrupted": self.interrupted,
+            "warnings": self.warnings,
+            "wall_s": round(self.wall_s, 3),
+            "run_wall_s": round(self.run_wall_s, 3),
+            "sim_time_s": round(self.sim_time_s, 3),
+            "tolerance": json.loads(self.tolerance.to_json(orient="records")) if self.tolerance is not None else [],
+        }
+
+
+ProgressFn = Callable[[int, int, "dict[str, Any] | None"], None]
+
+
+def run_sweep(
+    experiment: Experiment | SweepPlan,
+    out_dir: str | os.PathLike,
+    *,
+    workers: int = 1,
+    scheduler=None,
+    episode_fn: str | Callable | None = None,
+    character=None,
+    traces: bool = True,
+    progress: ProgressFn | None = None,
+    episode_timeout_s: float | None = None,
+    consolidate_every_s: float = CONSOLIDATE_EVERY_S,
+) -> SweepSummary:
+    """Run every episode of `experiment` not yet stored in `out_dir`, storing each as it ends.
+
+    workers     local worker processes (spawn); ignored with `scheduler`
+    scheduler   Dask scheduler address 'tcp://HOST:PORT', a distributed.Client or a cluster
+    episode_fn  'module:function' or a module-level function (config, *, traces) ->
+                EpisodeResult; default deficit.sim.episode.run_episode
+    progress    called as progress(done, total, row) after each stored episode (row None at start)
+
+    On resume, stored episodes are checked against the plan and their traces' sha256
+    (`verified_rows`): the ones that fail are set aside in rejected/ and run again, as are
+    episodes stored as error:* (their earlier tracebacks go to errors_history.json).
+
+    Raises SweepError for a foreign or unwritable results directory, a bad option, clip or
+    policy, UnknownNameError for bad names. KeyboardInterrupt is re-raised after the finished
+    episodes are consolidated."""
+    t_start = time.perf_counter()
+    if episode_timeout_s is not None and not (isinstance(episode_timeout_s, (int, float))
+                                              and math.isfinite(episode_timeout_s) and episode_timeout_s > 0):
+        raise SweepError(f"--episode-timeout {episode_timeout_s!r}: expected a finite number of seconds > 0")
+    if isinstance(experiment, SweepPlan):
+        plan = experiment
+    else:
+        if character is None:
+            character = load_character(experiment.model)
+        plan = expand(experiment, character)
+    out = Path(out_dir)
+    fn_ref = episode_fn_ref(episode_fn)
+    if workers < 1:
+        raise SweepError(f"--workers must be >= 1, got {workers}")
+    run_info = {
+        "start_time": utc_now(),
+        "end_time": None,
+        **git_commit(),
+        "deficit_version": __version__,
+        "workers": workers if scheduler is None else None,
+        "scheduler": None if scheduler is None else str(getattr(scheduler, "scheduler_address", scheduler)),
+        "episode_fn": fn_ref,
+        "status": "running",
+    }
+    if fn_ref == DEFAULT_EPISODE_FN:
+        preflight(plan, character)
+    files = files_hashes(plan, character)
+    check_output_dir(out)
+    check_dir(out, plan, files)  # before the lock file is created: a refused directory stays untouched
+    with dir_lock(out):
+        manifest = prepare_dir(out, plan, character, run_info, files)
+        for d in (out / PARTS_DIR, out / TRACES_DIR):
+            d.mkdir(exist_ok=True)
+            remove_temp_files(d)
+        remove_temp_files(out)
+        ids = plan.episode_ids()
+        done, rejected = verified_rows(out, plan.configs, traces_expected=traces, set_aside=True)
+        retry = {i: r for i, r in done.items() if is_error_reason(r.get("fall_reason"))}
+        if retry:
+            record_error_history(out, retry)
+        rows = dict(done)  # episode_id -> row: everything stored, kept for consolidation (errors until rerun)
+        todo = [c for c, i in zip(plan.configs, ids) if i not in done or i in retry]
+        total = len(plan.configs)
+        n_done = len(done) - len(retry)
+        run_info["reused"], run_info["retried"], run_info["rejected"] = n_done, len(retry), len(rejected)
+        if progress:
+            progress(n_done, total, None)
+        ran = failed = 0
+        sim_time = 0.0
+        errors: list[tuple[str, str]] = []
+        t_ready = [time.perf_counter()]
+        interrupted = False
+
+        def mark_ready():
+            t_ready[0] = time.perf_counter()
+
+        last_consolidate = time.monotonic()
+        stream = None
+        try:
+            if todo:
+                if scheduler is not None:
+                    stream = run_dask(todo, fn_ref, scheduler, traces=traces, groups_full=plan.groups_full,
+                                      on_ready=mark_ready)
+                else:
+                    stream = run_local(todo, fn_ref, workers, traces=traces, groups_full=plan.groups_full,
+                                       timeout_s=episode_timeout_s, on_ready=mark_ready)
+                for cfg, result, err in stream:
+                    rec = store_result(out, result, err, plan.groups)
+                    rows[result.episode_id] = rec
+                    ran += 1
+                    n_done += 1
+                    sim_time += float(result.sim_time_s or 0.0)
+                    reason = result.fall_reason
+                    if reason == REASON_DIVERGED or reason.startswith(REASON_ERROR_PREFIX):
+                        failed += 1
+                        errors.append((result.episode_id, f"{reason}: {err.strip().splitlines()[-1] if err else ''}"))
+                    if progress:
+                        progress(n_done, total, rec)
+                    if time.monotonic() - last_consolidate > consolidate_every_s:
+                        write_tables(out, plan.configs, plan.groups, rows)
+                        last_consolidate = time.monotonic()
+        except KeyboardInterrupt:
+            interrupted = True
+            raise
+        finally:
+            if stream is not None:
+                stream.close()  # stops the workers now, not when the traceback is freed
+            t_end = time.perf_counter()
+            df, tol = write_tables(out, plan.configs, plan.groups, rows, finalize=True)
+            n_errored = sum(1 for i in ids if i in rows and is_error_reason(rows[i].get("fall_reason")))
+            complete = all(i in rows for i in ids) and n_errored == 0
+            run_info["end_time"] = utc_now()
+            run_info["ran"] = ran
+            run_info["errored"] = n_errored
+            run_info["status"] = "interrupted" if interrupted else ("complete" if complete else "incomplete")
+            manifest["end_time"] = run_info["end_time"]
+            manifest["complete"] = complete
+            manifest["runs"][-1] = run_info
+            atomic_write_json(out / MANIFEST, manifest)
+    warnings = list(run_info.get("warnings", []))
+    if rejected:
+        shown = "; ".join(f"{e}: {r}" for e, r in rejected[:3]) + ("; ..." if len(rejected) > 3 else "")
+        warnings.append(f"{len(rejected)} stored episode result(s) failed the resume checks and were set aside in "
+                        f"{out / REJECTED_DIR} (see rejected.json there; nothing deleted), then run again: {shown}")
+    if n_errored:
+        warnings.append(_errored_warning(df, n_errored))
+    return SweepSummary(
+        out_dir=out,
+        fingerprint=plan.fingerprint,
+        total=total,
+        skipped=len(done) - len(retry),
+        retried=len(retry),
+        rejected=rejected,
+        errored=n_errored,
+        complete=complete,
+        ran=ran,
+        failed=failed,
+        interrupted=interrupted,
+        wall_s=time.perf_counter() - t_start,
+        run_wall_s=t_end - t_ready[0] if ran else 0.0,
+        sim_time_s=sim_time,
+        episodes=df,
+        tolerance=tol,
+        errors=errors,
+        warnings=warnings + _baseline_warnings(df),
+    )
+
+
+def _errored_warning(df, n_errored: int) -> str:
+    from collections import Counter
+
+    reasons = Counter(r for r in df["fall_reason"] if is_error_reason(r))
+    why = ", ".join(f"{r} x{n}" for r, n in sorted(reasons.items()))
+    return (f"{n_errored} episode(s) ended in an error ({why}): errors are not outcomes, so these episodes count "
+            "in no tolerance row (their rows are incomplete, not failed) and the sweep is not complete; rerun the "
+            "same command to run them again (tracebacks in errors.json)")
+
+
+def _baseline_warnings(df) -> list[str]:
+    """Experiments that fail at 100 % strength (tolerance.baseline_failures); episodes that ended
+    in an error are no outcome and do not count."""
+    if df is None or len(df) == 0 or "success" not in df:
+        return []
+    return baseline_failures(df[~df["fall_reason"].map(is_error_reason).astype(bool)])

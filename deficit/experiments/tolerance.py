@@ -1,0 +1,200 @@
+"""The tolerance rule — one implementation: the sweep's tolerance.csv, the report and the thesis
+comparison all call it.
+
+An *experiment* is one (motion, target, side): a motion with one weakened muscle set, run at
+strength levels (high to low) with several seeds each.
+
+- A level *succeeds* when all its seeds succeeded (rule "all", the default and the sweep's;
+  "majority" and "any" are available): `level_verdict`.
+- Going down from the strongest level, the *tolerated level* is the lowest level of the unbroken
+  run of succeeding levels, the *first failing level* the one right below it (NaN when none):
+  `tolerance_walk`. A level whose unfinished seeds could still change its outcome stops the walk.
+- Episodes that ended in `error:*` (they raised, their worker died, they timed out) have no
+  outcome (`is_error_reason`): they count as unfinished, never as failures. 'diverged' is an
+  outcome (the simulation blew up) and a failure.
+- An experiment failing at 100 % strength measures the controller, not the weakness:
+  `baseline_failures` says so.
+
+Levels are named two ways: `level_key` in stored column names (tolerance.csv `frames_0.8`) and
+`level_percent` on screen ("80%").
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Iterable, Sequence
+
+from deficit.sim.records import REASON_ERROR_PREFIX, EpisodeConfig
+
+EXPERIMENT_KEY = ["motion", "target", "side"]  # one experiment: a motion with one weakened set on one side
+
+
+def level_key(level: float) -> str:
+    """How a level is spelled in stored column names (tolerance.csv frames_<L>, success_<L>):
+    1.0 -> '1.0', 0.8 -> '0.8', 0.25 -> '0.25'."""
+    return repr(round(float(level), 6))
+
+
+def level_percent(level: float) -> str:
+    """How a level is shown to a reader: 0.8 -> '80%'."""
+    return f"{float(level) * 100:.0f}%"
+
+
+def is_error_reason(reason: Any) -> bool:
+    """True for 'error:*' fall reasons: the episode did not run to an outcome (it raised, its
+    worker died, it timed out). Such an episode is not a failure of the motion: it is left out of
+    tolerance tables (its row is incomplete) and rerun when the sweep resumes. 'diverged' is an
+    outcome (the simulation blew up) and stays a failure."""
+    return isinstance(reason, str) and reason.startswith(REASON_ERROR_PREFIX)
+
+
+SUCCESS_RULES = ("majority", "all", "any")
+
+
+def level_verdict(n_success: int, n_done: int, n_planned: int, rule: str = "all") -> bool | None:
+    """True/False once a level's outcome is decided under `rule` ("all" seeds succeed, the
+    default and the sweep's; "majority"; "any"), None while unfinished seeds could still change
+    it. n_done counts episodes with an outcome (errored episodes are not done)."""
+    n_planned = max(n_planned, n_done)
+    best, worst = n_success + (n_planned - n_done), n_success  # remaining seeds all pass / fail
+    if rule == "all":
+        ok = lambda k: k == n_planned  # noqa: E731
+    elif rule == "majority":
+        ok = lambda k: 2 * k > n_planned  # noqa: E731
+    elif rule == "any":
+        ok = lambda k: k > 0  # noqa: E731
+    else:
+        raise ValueError(f"unknown success rule {rule!r}; use one of {SUCCESS_RULES}")
+    if ok(worst):
+        return True
+    if not ok(best):
+        return False
+    return None
+
+
+def tolerance_walk(per_level: Iterable[tuple[float, int, int, int]], rule: str = "all") -> tuple[float, float]:
+    """(tolerated level, first failing level) from (level, n_success, n_done, n_planned) per level.
+
+    Going down from the strongest level: a decided success extends the tolerated run, a decided
+    failure is the first failing level and ends the walk, an undecided level (seeds still to run,
+    or errored) ends it with both levels provisional. NaN where there is none."""
+    tolerated = failing = math.nan
+    for level, n_success, n_done, n_planned in sorted(per_level, key=lambda t: -t[0]):
+        verdict = level_verdict(n_success, n_done, n_planned, rule) if n_done or n_planned else None
+        if verdict is True:
+            tolerated = level
+            continue
+        if verdict is False:
+            failing = level
+        break
+    return tolerated, failing
+
+
+def tolerance_table(df, configs: Sequence[EpisodeConfig]):
+    """One row per (motion, target, side) of the plan.
+
+    tolerated_level      lowest level L such that L and every higher planned level have all
+                         seeds successful; NaN if the highest level already fails
+    first_failing_level  going down from the highest level, the first level at which not all
+                         seeds succeed; NaN if none does
+    frames_<L>           mean survived frames over the finished seeds at level L
+    success_<L>          number of seeds successful at level L
+    complete             every planned episode of the row has an outcome; while not, a level
+                         with unfinished seeds and no failure stops the walk (unknown yet)
+    errors               planned episodes of the row that ended in error:* (no outcome: they
+                         count as unfinished, never as failures, and are rerun on resume)
+
+    The rule itself is `tolerance_walk` (also used by the report and the thesis
+    comparison)."""
+    import numpy as np
+    import pandas as pd
+
+    keys: dict[tuple[str, str, str], dict[str, Any]] = {}
+    for c in configs:
+        k = (c.motion, c.target, c.side)
+        d = keys.setdefault(k, {"muscles": ";".join(c.muscles), "levels": {}})
+        d["levels"].setdefault(float(c.level), set()).add(int(c.seed))
+    all_levels = sorted({float(c.level) for c in configs}, reverse=True)
+    records = []
+    errored = df["fall_reason"].map(is_error_reason).astype(bool) if len(df) and "fall_reason" in df else None
+    n_errors = {}
+    if errored is not None and errored.any():
+        n_errors = df[errored].groupby(["motion", "target", "side"], sort=False).size().to_dict()
+        df = df[~errored]  # errors are not outcomes: those episodes have not finished
+    by_key = {k: g for k, g in df.groupby(["motion", "target", "side"], sort=False)} if len(df) else {}
+    for k, d in keys.items():
+        g = by_key.get(k)
+        levels = sorted(d["levels"], reverse=True)
+        seeds = max(len(s) for s in d["levels"].values())
+        rec: dict[str, Any] = {
+            "motion": k[0],
+            "target": k[1],
+            "side": k[2],
+            "muscles": d["muscles"],
+            "seeds": seeds,
+            "clip_frames": int(g["clip_frames"].max()) if g is not None and len(g) else 0,
+            "tolerated_level": math.nan,
+            "first_failing_level": math.nan,
+        }
+        complete = True
+        per_level = {}
+        for L in levels:
+            gl = g[np.isclose(g["level"], L)] if g is not None else None
+            n_done = 0 if gl is None else len(gl)
+            n_succ = 0 if gl is None else int(gl["success"].sum())
+            per_level[L] = (n_done, n_succ, len(d["levels"][L]))
+            if n_done < len(d["levels"][L]):
+                complete = False
+        # a failure, or unfinished seeds: the walk down stops there
+        tolerated, failing = tolerance_walk([(L, n_succ, n_done, n_plan) for L, (n_done, n_succ, n_plan)
+                                             in per_level.items()])
+        rec["tolerated_level"] = tolerated
+        rec["first_failing_level"] = failing
+        rec["complete"] = complete
+        rec["errors"] = int(n_errors.get(k, 0))
+        for L in all_levels:
+            lab = level_key(L)
+            if L in per_level:
+                gl = g[np.isclose(g["level"], L)] if g is not None else None
+                rec[f"frames_{lab}"] = float(gl["survived_frames"].mean()) if gl is not None and len(gl) else math.nan
+                rec[f"success_{lab}"] = per_level[L][1]
+            else:
+                rec[f"frames_{lab}"] = math.nan
+                rec[f"success_{lab}"] = math.nan
+        records.append(rec)
+    cols = ["motion", "target", "side", "muscles", "seeds", "clip_frames", "tolerated_level",
+            "first_failing_level", "complete", "errors"]
+    for L in all_levels:
+        cols += [f"frames_{level_key(L)}", f"success_{level_key(L)}"]
+    return pd.DataFrame(records, columns=cols)
+
+
+def outcome_episodes(episodes):
+    """The episodes (a DataFrame) that have an outcome: without those that ended in `error:*`."""
+    if "fall_reason" not in episodes.columns or episodes.empty:
+        return episodes
+    return episodes[~episodes["fall_reason"].map(is_error_reason).astype(bool)]
+
+
+def baseline_failures(episodes) -> list[str]:
+    """One warning per experiment whose full-strength (100 %) episodes did not all succeed: there the
+    motion fails without any deficit, so its tolerated level measures the controller, not the
+    weakness (e.g. the Lee 2019 walk over a 20 s episode)."""
+    import numpy as np
+    import pandas as pd
+
+    out = []
+    episodes = outcome_episodes(episodes)  # an error is no outcome: it does not fail the baseline
+    full = episodes[np.isclose(episodes["level"], 1.0)]
+    for key, grp in full.groupby(EXPERIMENT_KEY):
+        ok = int(grp["success"].astype(bool).sum())
+        if ok < len(grp):
+            reasons = grp.loc[~grp["success"].astype(bool), "fall_reason"].replace("", "not achieved")
+            frames = pd.to_numeric(grp["survived_frames"], errors="coerce").dropna()
+            clip = pd.to_numeric(grp["clip_frames"], errors="coerce").dropna()
+            alive = (f"; survived {int(frames.min())}-{int(frames.max())} of {int(clip.max())} frames"
+                     if len(frames) and len(clip) else "")
+            why = ", ".join(sorted(set(map(str, reasons))))
+            out.append(f"{' / '.join(map(str, key))}: fails at 100 % strength in {len(grp) - ok} of {len(grp)} "
+                       f"seeds ({why}{alive}): the motion fails without any deficit, so its tolerated level "
+                       f"says nothing about the weakness; shorten the episode or fix the baseline first")
+    return out
