@@ -948,12 +948,15 @@ def test_cli_json_says_incomplete_while_errors_remain(tmp_path, monkeypatch):
     base = ["--motion", "walk", "--group", "trunk", "--levels", "1,0.5", "--out", "o", "--json", "--episode-fn",
             FAKE, "--character", "test_sweep:FakeCharacter"]
     r = CliRunner().invoke(_app(), base)
-    assert r.exit_code == 0, r.output
+    assert r.exit_code == 3, r.output  # errored episodes: no outcome, so the sweep did not finish
     js = json.loads(r.stdout[: r.stdout.index("\n}\n") + 2])
     assert js["complete"] is False and js["errored"] == 1 and js["tolerance"][0]["complete"] is False
     assert "INCOMPLETE" in r.output and "1 episode(s) ended in an error" in r.output
+    last = r.stderr.strip().splitlines()[-1]
+    assert last == "incomplete: 1 episodes errored; rerun the same command to retry them", r.stderr
     monkeypatch.delenv("FAKE_EPISODE_BREAK")
     r = CliRunner().invoke(_app(), base)
+    assert r.exit_code == 0, r.output
     js = json.loads(r.stdout[: r.stdout.index("\n}\n") + 2])
     assert js["complete"] is True and js["retried"] == 1 and js["errored"] == 0 and js["ran"] == 1
 

@@ -111,6 +111,10 @@ def sweep(
     on each --side, for --seeds seeds. Every finished episode is stored at once: kill the sweep
     and rerun the same command to run only the missing episodes.
 
+    Exit codes: 0 complete; 2 bad input (nothing run); 3 incomplete: episodes ended in error:*
+    (raised, worker died, timed out) and have no outcome; rerun the same command to retry them;
+    130 interrupted.
+
     Example:
 
         deficit sweep --motion walk --group gluteus_medius --group plantar_flexors --seeds 3 --workers 2 --out results/walk_gm
@@ -202,3 +206,7 @@ def sweep(
         err_console.print(f"... and {len(summary.errors) - 5} more (see {out}/errors.json)")
     if not json_out:
         out_console.print(f"wrote {out}/episodes.parquet, episodes.csv, tolerance.csv, traces/, manifest.json")
+    if summary.errored:  # no outcome for them: the sweep is not done, whatever the summary table shows
+        err_console.print(f"incomplete: {summary.errored} episodes errored; rerun the same command to retry them",
+                          highlight=False, soft_wrap=True)
+        raise typer.Exit(3)
