@@ -669,6 +669,40 @@ def _interrupted(tmp_path, exp, n=8):
     return out, seen
 
 
+def test_report_loader_skips_invalid_parts_and_moves_nothing(tmp_path):
+    """The report reads a sweep in progress through the sweep's own checks: a part that is not the
+    planned episode, holds impossible values, has a trace other than the one written with it, or
+    belongs to no episode of plan.json is left out and named on the page; nothing is moved."""
+    from deficit.report.html import render_report
+    from deficit.report.load import load_results
+
+    exp = make_exp()
+    out, done = _interrupted(tmp_path, exp, n=8)
+    parts, traces = out / "parts", out / "traces"
+    for name in ("episodes.parquet", "episodes.csv", "tolerance.csv"):
+        (out / name).unlink()  # as after a SIGKILL before the first consolidation: the parts are the only record
+    part = {eid: json.loads((parts / f"{eid}.json").read_text()) for eid in done}
+    (parts / f"{done[0]}.json").write_text(json.dumps({**part[done[0]], "level": 0.25}))
+    (parts / f"{done[1]}.json").write_text(json.dumps({**part[done[1]], "survived_frames": -999}))
+    (traces / f"{done[2]}.parquet").write_bytes((traces / f"{done[3]}.parquet").read_bytes())
+    (parts / "feedfacecafebeef.json").write_text(json.dumps({**part[done[4]], "episode_id": "feedfacecafebeef"}))
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+
+    res = load_results(out)
+    assert set(res.episodes["episode_id"]) == set(done[3:])
+    invalid = sorted(w for w in res.warnings if w.startswith("skipped invalid part"))
+    assert len(invalid) == 4, res.warnings
+    why = {w.split(":")[0].removeprefix("skipped invalid part "): w for w in invalid}
+    assert "level 0.25 is not the plan's" in why[f"parts/{done[0]}.json"]
+    assert "survived_frames -999" in why[f"parts/{done[1]}.json"]
+    assert "sha256 differs" in why[f"parts/{done[2]}.json"]
+    assert "not an episode of this sweep's plan.json" in why["parts/feedfacecafebeef.json"]
+    page = render_report(out, tmp_path / "page.html").html.read_text(encoding="utf-8")
+    assert f"skipped invalid part parts/{done[0]}.json" in page
+    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after == before  # the report moves nothing
+
+
 def test_invalid_parts_and_traces_are_set_aside_and_rerun(tmp_path):
     """A malformed-results corpus made here: parts with impossible values or another identity,
     foreign and unreadable parts, deleted, truncated and swapped traces. Each is moved to

@@ -9,7 +9,9 @@ The directory contract (written by `deficit sweep`):
     parts/                             present while a sweep runs: episode rows written so far
 
 Nothing here simulates; a report is derived from stored results only. Files that cannot be
-read (a part being written, a truncated trace) are skipped and listed in `Results.warnings`.
+read (a part being written, a truncated trace) are skipped and listed in `Results.warnings`, as
+are parts that fail the sweep's checks against plan.json and their trace's sha256
+(deficit.experiments.checks.part_problems; nothing is moved).
 """
 from __future__ import annotations
 
@@ -19,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pandas as pd
+
+from deficit.experiments.checks import part_problems
 
 EPISODE_COLUMNS = [
     "episode_id", "motion", "target", "muscles", "side", "level", "seed",
@@ -180,10 +184,14 @@ def load_results(results_dir: str | Path) -> Results:
     parts_dir = root / "parts"
     n_parts = 0
     if parts_dir.is_dir():
+        invalid = part_problems(root)  # the sweep's resume checks (plan.json, trace sha256); moves nothing
         for path in sorted(parts_dir.rglob("*")):
             if not path.is_file() or _is_temporary(path):
                 continue
             if path.suffix not in (".parquet", ".csv", ".json"):
+                continue
+            if path.parent == parts_dir and path.name in invalid:
+                warnings.append(f"skipped invalid part {path.relative_to(root)}: {invalid[path.name]}")
                 continue
             try:
                 table = _read_table(path)
