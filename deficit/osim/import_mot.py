@@ -53,30 +53,6 @@ STYLES = {  # hip-centre midpoint in the pelvis frame (m), leg length hip->ankle
 }
 
 
-def _motion_api():
-    """ReferenceTrajectory, trajectory_to_bvh and put_on_ground from deficit.motion: the package-level
-    names when it exports them, else the module that holds each (the package is being split)."""
-    import importlib
-
-    where = {
-        "ReferenceTrajectory": ("deficit.motion", "deficit.motion.trajectory"),
-        "trajectory_to_bvh": ("deficit.motion", "deficit.motion.humanoid_bvh", "deficit.motion.retarget"),
-        "put_on_ground": ("deficit.motion", "deficit.motion.contacts", "deficit.motion.retarget"),
-    }
-    found = []
-    for name, mods in where.items():
-        for mod in mods:
-            try:
-                obj = getattr(importlib.import_module(mod), name)
-            except (ImportError, AttributeError):
-                continue
-            found.append(obj)
-            break
-        else:
-            raise ImportError(f"deficit.motion has no {name} (looked in {', '.join(mods)})")
-    return tuple(found)
-
-
 def _rot(seq_angles) -> "np.ndarray":
     """Intrinsic Z, X, Y rotations (T,) each -> (T, 4) quaternions (x, y, z, w)."""
     from scipy.spatial.transform import Rotation
@@ -114,7 +90,9 @@ def mot_to_trajectory(path: str | os.PathLike, fps: float | None = None, knee_fl
     """Read an OpenSim coordinate file and return (ReferenceTrajectory on the humanoid, info dict)."""
     from scipy.spatial.transform import Rotation
 
-    ReferenceTrajectory, _, put_on_ground = _motion_api()
+    from deficit.motion.contacts import put_on_ground
+    from deficit.motion.trajectory import ReferenceTrajectory
+
     tab = read_mot(path)
     missing = [c for c in REQUIRED if not tab.has(c)]
     if missing:
@@ -183,7 +161,8 @@ def mot_to_trajectory(path: str | os.PathLike, fps: float | None = None, knee_fl
 
 def import_mot(path: str | os.PathLike, out: str | os.PathLike, **kw) -> dict:
     """Write the clip of an OpenSim coordinate file as a BVH on the humanoid's skeleton; returns info."""
-    _, trajectory_to_bvh, _ = _motion_api()
+    from deficit.motion.humanoid_bvh import trajectory_to_bvh
+
     traj, info = mot_to_trajectory(path, **kw)
     trajectory_to_bvh(traj, out)
     info["out"] = os.fspath(out)
