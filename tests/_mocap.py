@@ -18,6 +18,29 @@ import numpy as np
 
 ASF_UNIT_M = 0.0254 / 0.45  # one CMU ASF length unit in metres
 ZYX = ("Zrotation", "Yrotation", "Xrotation")
+
+# a two-joint clip for parser tests (test_bvh, test_mocap_robustness): line 20 is the last frame
+SMALL = """HIERARCHY
+ROOT Hips
+{
+  OFFSET 0 100 0
+  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
+  JOINT Knee
+  {
+    OFFSET 0 -40 0
+    CHANNELS 3 Zrotation Xrotation Yrotation
+    End Site
+    {
+      OFFSET 0 -40 0
+    }
+  }
+}
+MOTION
+Frames: 2
+Frame Time: 0.0333333
+1 90 2 0 0 0 0 0 0
+1 90 2 90 0 0 30 0 0
+"""
 POS = ("Xposition", "Yposition", "Zposition")
 
 

@@ -13,31 +13,11 @@ from deficit.motion.bvh.data import BVHError, Bvh, BvhJoint
 from deficit.motion.bvh.parse import parse_bvh, read_bvh
 from deficit.motion.bvh.write import write_bvh
 
+from _mocap import SMALL
+
 MASS_MOTION = next((str(p) for p in (
     __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "reference" / "mass" / "motion",
     __import__("pathlib").Path("/work/shared/reference/mass/motion")) if p.is_dir()), "/nonexistent")  # skip if absent
-
-SMALL = """HIERARCHY
-ROOT Hips
-{
-  OFFSET 0 100 0
-  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
-  JOINT Knee
-  {
-    OFFSET 0 -40 0
-    CHANNELS 3 Zrotation Xrotation Yrotation
-    End Site
-    {
-      OFFSET 0 -40 0
-    }
-  }
-}
-MOTION
-Frames: 2
-Frame Time: 0.0333333
-1 90 2 0 0 0 0 0 0
-1 90 2 90 0 0 30 0 0
-"""
 
 
 def _angle_deg(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:

@@ -17,7 +17,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
-from _mocap import ASF_UNIT_M, chain_text, cmu_like_text, daz_like_text
+from _mocap import ASF_UNIT_M, SMALL, chain_text, cmu_like_text, daz_like_text
 from deficit.cli.motion import app as motion_app
 from deficit.motion.bvh.data import BVHError
 from deficit.motion.bvh.parse import parse_bvh, read_bvh
@@ -168,27 +168,6 @@ def test_daz_preset_detected_and_retargeted(tmp_path):
 # ----------------------------------------------------------------------------------------------
 # finite but absurd values: one BVHError naming file, line, value and the accepted range
 
-SMALL = """HIERARCHY
-ROOT Hips
-{
-  OFFSET 0 100 0
-  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
-  JOINT Knee
-  {
-    OFFSET 0 -40 0
-    CHANNELS 3 Zrotation Xrotation Yrotation
-    End Site
-    {
-      OFFSET 0 -40 0
-    }
-  }
-}
-MOTION
-Frames: 2
-Frame Time: 0.0333333
-1 90 2 0 0 0 0 0 0
-1 90 2 90 0 0 30 0 0
-"""
 
 ABSURD = [  # (name, replace this, by this, line, words the message must contain)
     ("rotation_1e300", "1 90 2 90 0 0 30 0 0", "1 90 2 90 0 0 1e300 0 0", 20, ["'1e300'", "column 7", "Knee Zrotation",

@@ -126,12 +126,11 @@ def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0,
             flights.step(any(link in foot_links for link, _ in sim.contacts()), t)
         if (step + 1) % rec_every == 0:
             t1 = (step + 1) * dt
-            reason = recorder.check_survival(state)
+            reason, lost = recorder.judge(state, t1)
             if reason:
                 fall_reason, fall_time = reason, t1
                 break
-            ee, pel = recorder.measure(state, t1)
-            if achieved_until is None and recorder.tracking_lost(ee, pel):
+            if achieved_until is None and lost:
                 achieved_until = t1
             if frame_callback is not None:
                 frame_callback(sim, t1, a)

@@ -105,6 +105,15 @@ class Recorder:
             return "pelvis_low"
         return ""
 
+    def judge(self, state, t_s: float) -> tuple[str, bool]:
+        """One recorded frame: (fall reason or '', tracking lost at this frame). A fallen frame is not
+        measured (the episode ends there)."""
+        reason = self.check_survival(state)
+        if reason:
+            return reason, False
+        ee, pelvis = self.measure(state, t_s)
+        return "", self.tracking_lost(ee, pelvis)
+
     def tracking_lost(self, ee: float, pelvis: float) -> bool:
         """The achievement rule for one recorded frame's deviations (from `measure`)."""
         return ee > self.ee_tolerance_m or pelvis > self.pelvis_tolerance_m

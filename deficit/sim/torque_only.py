@@ -193,12 +193,11 @@ def run_torque_only(
                                   links=sorted(set(links)), tau=tau.copy(), last=dict(getattr(layer, "last", {}))))
             if steps % rec_every == 0:
                 t1 = steps * dt
-                reason = recorder.check_survival(state)
+                reason, lost = recorder.judge(state, t1)
                 if reason:
                     fall_reason, fall_time = reason, t1
                     break
-                ee, pel = recorder.measure(state, t1)
-                if achieved_until is None and recorder.tracking_lost(ee, pel):
+                if achieved_until is None and lost:
                     achieved_until = t1
                     if stop_on_fail:
                         break
