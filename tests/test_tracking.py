@@ -96,7 +96,8 @@ def test_balance_single_leg_torque_only(balance):
 def test_zero_torque_collapses(balance):
     """The same runner reports a fall when the layer's torques are not applied (tests can fail)."""
     from deficit.model.rig import rig_for
-    from deficit.sim.outcome import RECORD_HZ, fall_height_m
+    from deficit.model.rig import fall_height_m
+    from deficit.sim.outcome import RECORD_HZ
 
     r = run_torque_only(TrackingLayer(balance), 2.0, seed=1, torque_scale=0.0, frames_at=(0.0,))
     assert not r["survived"] and r["fall_reason"] == "pelvis_low", r["fall_reason"]

@@ -28,7 +28,9 @@ def collect_states(layer, character: Character, seconds: float, seeds: list[int]
                    progress=None) -> Dataset:
     """Torque-only rollouts of the trajectory layer; records moment arms, lengths, desired torques."""
     from ..engine import MuscleSim
+    from ..model.rig import fall_height_m, rig_for
 
+    fallen_below = fall_height_m(rig_for(character))  # stop a rollout where an episode would call it a fall
     mlayer = character.muscle_layer()
     pairs = reachable_pairs(mlayer)
     Gs, Ls, Ts = [], [], []
@@ -49,7 +51,7 @@ def collect_states(layer, character: Character, seconds: float, seeds: list[int]
             sim.io.apply_torques(tau)
             sim.p.stepSimulation()
             state = sim.io.read()
-            if state.base_pos[1] < 0.5:
+            if state.base_pos[1] < fallen_below:
                 break
             if progress is not None and step % 240 == 0:
                 progress()

@@ -21,6 +21,17 @@ import numpy as np
 
 from deficit.skeleton.humanoid import FOOT_BODIES, SOLE_HALF_M, SOLE_POINT_M, STANDING_PELVIS_M, HumanoidSpec
 
+DEFAULT_FALL_HEIGHT_M = 0.55  # humanoid pelvis height below which it has fallen (standing: 0.88 m)
+
+
+def fall_height_m(rig, override: float | None = None) -> float:
+    """The pelvis height below which the character has fallen (episodes, the torque-only runner and
+    training rollouts all use it): `override` if given, else DEFAULT_FALL_HEIGHT_M scaled by the
+    character's standing pelvis height (the humanoid's ratio is exactly 1)."""
+    if override is not None:
+        return override
+    return DEFAULT_FALL_HEIGHT_M * (rig.pelvis_height_m / STANDING_PELVIS_M)
+
 # DeepMimic's PD gains for the humanoid (humanoid3d character file), per joint class
 KP = {"chest": 1000, "neck": 100, "hip": 500, "knee": 500, "ankle": 400, "shoulder": 400, "elbow": 300}
 KD = {"chest": 100, "neck": 10, "hip": 50, "knee": 50, "ankle": 40, "shoulder": 40, "elbow": 30}

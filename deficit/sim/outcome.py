@@ -6,7 +6,7 @@ One definition each, used by the episode (deficit.sim.episode) and the torque-on
   survival     finite state and speeds below MAX_SPEED_MPS / MAX_ANGULAR_SPEED; no body but the
                rig's foot bodies touching the ground (bodies without collision, MASS's
                contact="Off": their bounding box below the ground); the pelvis above the fall
-               height: DEFAULT_FALL_HEIGHT_M for the humanoid (standing pelvis 0.88 m), scaled by
+               height: deficit.model.rig.DEFAULT_FALL_HEIGHT_M for the humanoid (standing pelvis 0.88 m), scaled by
                the character's standing pelvis height (`fall_height_m`)
   achievement  end effectors relative to the pelvis (each in its own heading frame) within
                `ee_tolerance_m` of the reference on average, pelvis within `pelvis_tolerance_m` of
@@ -25,23 +25,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deficit.skeleton.humanoid import STANDING_PELVIS_M
+from deficit.model.rig import fall_height_m  # the one fall-height rule lives with the rig
 from deficit.skeleton.kinematics import forward_kinematics, quat_to_matrix
 
 RECORD_HZ = 30.0  # traces, survival frames and outcome checks at the clips' frame rate
-DEFAULT_FALL_HEIGHT_M = 0.55  # humanoid pelvis height below which it has fallen (standing: 0.88 m)
 MAX_SPEED_MPS = 50.0  # faster than this = the simulation diverged
 MAX_ANGULAR_SPEED = 200.0  # rad/s of the pelvis, likewise
 MIN_FLIGHT_S = 0.05  # a hop counts when both feet are off the ground at least this long
-
-
-def fall_height_m(rig, override: float | None = None) -> float:
-    """The pelvis height below which the character has fallen: `override` if given, else
-    DEFAULT_FALL_HEIGHT_M scaled by the character's standing pelvis height (the humanoid's ratio is
-    exactly 1)."""
-    if override is not None:
-        return override
-    return DEFAULT_FALL_HEIGHT_M * (rig.pelvis_height_m / STANDING_PELVIS_M)
 
 
 def _yaw(quat) -> float:
