@@ -23,6 +23,8 @@ def _mount() -> None:
     app.command("train")(train_cli.train)
     app.add_typer(policy_cli.policy_app, name="policy")
     app.add_typer(bench_cli.bench_app, name="bench")
+    from . import export as export_cli  # OpenSim files of a stored episode (issue 14); no OpenSim needed
+    app.command("export")(export_cli.export)
     try:  # sub-apps of other modules (motion, sweep, report), mounted when present
         from . import motion as motion_cli
 
