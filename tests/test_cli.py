@@ -46,6 +46,11 @@ def test_model_check_json():
     assert gm["primary_axis"]["mean_moment_arm_m"] > 0.03
     # weakening a group lowers the torque about its primary axis
     assert gm["levels"]["0.2"]["right_hip.x"]["negative"] > gm["levels"]["0.6"]["right_hip.x"]["negative"] > fs["right_hip.x"]["negative"]
+    # capacity per kg of the named actions (issue 15; the checks themselves are in tests/test_inspect.py)
+    assert len(d["capacity_nm_per_kg"]) == 14 and all(isinstance(v, float) for v in d["capacity_nm_per_kg"].values())
+    ke = d["curves"]["knee_extension"]
+    assert len(ke["angles_deg"]) == len(ke["capacity_nm_per_kg"]) > 10
+    assert "calibration 1" in d["capacity_definition"]
 
 
 def test_run_rejects_bad_strength_and_names():

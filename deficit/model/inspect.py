@@ -1,10 +1,12 @@
 """Plain functions behind `deficit model info` and `deficit model check`."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from deficit.model import Character
-from deficit.skeleton.kinematics import forward_kinematics, rest_pose
+from deficit.skeleton.kinematics import axis_angle_to_quat, forward_kinematics, quat_mul, rest_pose
 
 # primary axes per group for `model check`: (dof on the right side, sign of the primary action)
 PRIMARY_AXES = {
@@ -83,4 +85,254 @@ def model_check(character: Character) -> dict:
             k = int(np.argmax(np.abs(G[:, right]).sum(1)))
             entry["primary_axis"] = {"dof": dofs[k], "moment_arms_m": {names[i]: float(G[k, i]) for i in right}}
         out["groups"][g] = entry
+    out.update(capacities(character))
     return out
+
+
+# --------------------------------------------------------------------------- capacity per kg (issue 15)
+# Capacity of an anatomical action = the maximum isometric joint moment: every muscle whose moment arm
+# points in the action's direction fully activated at the pose (force-length at the pose, velocity 0,
+# f_v = 1), plus the net passive moment of ALL muscles (both sides, strength 1) about that DoF, from
+# MuscleLayer.moment_arms and MuscleLayer.muscle_state. Reported at calibration 1: the muscle file's f0
+# carries `scaling.calibration` (2.0 for the humanoid), so every moment is divided by it (f0 / calibration),
+# then by body mass. Right side; every joint not named in the posture is at the rest pose (identity).
+# The model has no gravity in this measure, so prone / supine / seated only matter through joint angles.
+#
+# Joint angles are anatomical, in degrees, right side, mapped to the humanoid's joint coordinates
+# (+x forward, +y up, +z right; spherical joints as child-frame rotations, composed intrinsically in
+# the order flexion (about z), abduction (about x), internal rotation (about the long axis y)):
+#   hip/shoulder flexion  +z        abduction  -x        internal rotation  +y
+#   knee flexion          -q        elbow flexion  +q     ankle dorsiflexion  +z (plantarflexion -z)
+ANGLE_AXES = {"flexion": (2, +1), "abduction": (0, -1), "internal_rotation": (1, +1), "dorsiflexion": (2, +1)}
+REVOLUTE_FLEXION_SIGN = {"right_knee": -1, "right_elbow": +1}
+CAPACITY_CALIBRATION = 1.0  # capacities are reported at this calibration (f0 / file calibration)
+
+
+@dataclass(frozen=True)
+class Action:
+    """A named anatomical action measured at a stated posture, with its published adult MVC."""
+
+    name: str
+    dof: str  # right-side DoF
+    sign: int  # sign of the torque of the action about `dof`
+    joint: str  # the joint whose angle the curve varies
+    angle: str  # which anatomical angle of `joint` (a key of ANGLE_AXES, or "flexion" for revolute joints)
+    test_angle_deg: float  # the angle of the published measurement
+    curve_deg: tuple  # (first, last, step) of the angle-torque curve
+    posture: dict  # the other joints: {joint: {angle: degrees}} (test posture we model)
+    posture_text: str
+    published_nm_per_kg: float  # adult isometric MVC per body mass at test_angle_deg
+    published_range: tuple  # (low, high) N·m/kg: the spread of the published values we know of
+    source: str
+
+
+SEATED_HIP = {"right_hip": {"flexion": 90.0}}
+SEATED_KNEE = {"right_hip": {"flexion": 90.0}, "right_knee": {"flexion": 90.0}}
+
+# Published adult isometric MVC, N·m/kg. HONESTY NOTE: these numbers were written from memory of the
+# published tables, not re-read from the papers (no library access when this table was written); every
+# one is marked "approx." with the range of values reported across studies/sexes as we recall them.
+# Verify against the papers before tightening any tolerance. Sexes pooled, young to middle-aged adults.
+ACTIONS: tuple[Action, ...] = (
+    Action("hip_flexion", "right_hip.z", +1, "right_hip", "flexion", 0.0, (-10, 110, 5), {},
+           "supine, knee extended, hip 0°", 1.8, (1.3, 2.4),
+           "approx.: Harbo, Brincks & Andersen 2012 Eur J Appl Physiol 112:267 (isometric, N·m/kg); "
+           "Anderson et al. 2007 J Biomech 40:3105 (young adults) — from memory of the published table; verify"),
+    Action("hip_extension", "right_hip.z", -1, "right_hip", "flexion", 0.0, (-10, 110, 5), {},
+           "supine/prone, knee extended, hip 0°", 2.2, (1.5, 3.0),
+           "approx.: Harbo et al. 2012; Anderson et al. 2007 (rises toward 90° flexion) — from memory; verify"),
+    Action("hip_abduction", "right_hip.x", -1, "right_hip", "abduction", 0.0, (-10, 40, 5), {},
+           "supine/side-lying, knee extended, hip 0°", 1.7, (1.2, 2.3),
+           "approx.: Harbo et al. 2012; Šarabon et al. 2021 (hip abd/add, isometric) — from memory; verify"),
+    Action("hip_adduction", "right_hip.x", +1, "right_hip", "abduction", 0.0, (-10, 40, 5), {},
+           "supine, knee extended, hip 0°", 1.7, (1.2, 2.3),
+           "approx.: Harbo et al. 2012; Šarabon et al. 2021 — from memory; verify"),
+    Action("hip_internal_rotation", "right_hip.y", +1, "right_hip", "internal_rotation", 0.0, (-30, 30, 5),
+           SEATED_HIP | {"right_knee": {"flexion": 90.0}},
+           "seated, hip 90° flexed, knee 90°, rotation neutral", 0.75, (0.5, 1.0),
+           "approx.: Sugimoto et al. 2014 (seated hip rotation, isometric); Šarabon et al. 2021 — from memory; verify"),
+    Action("hip_external_rotation", "right_hip.y", -1, "right_hip", "internal_rotation", 0.0, (-30, 30, 5),
+           SEATED_HIP | {"right_knee": {"flexion": 90.0}},
+           "seated, hip 90° flexed, knee 90°, rotation neutral", 0.70, (0.5, 0.95),
+           "approx.: Sugimoto et al. 2014; Šarabon et al. 2021 — from memory; verify"),
+    Action("knee_extension", "right_knee", +1, "right_knee", "flexion", 60.0, (0, 110, 5), SEATED_HIP,
+           "seated, hip 90° flexed, knee 60° flexion", 2.9, (2.2, 3.5),
+           "approx.: Harbo et al. 2012 (seated, isometric); Anderson et al. 2007 (peak 50-70°) — from memory; verify"),
+    Action("knee_flexion", "right_knee", -1, "right_knee", "flexion", 60.0, (0, 110, 5), SEATED_HIP,
+           "seated, hip 90° flexed, knee 60° flexion", 1.4, (1.0, 1.8),
+           "approx.: Harbo et al. 2012; Anderson et al. 2007 — from memory; verify"),
+    Action("ankle_plantarflexion", "right_ankle.z", -1, "right_ankle", "dorsiflexion", 0.0, (-30, 20, 5), {},
+           "prone, knee extended, ankle neutral (0°)", 2.0, (1.4, 2.8),
+           "approx.: Harbo et al. 2012; Anderson et al. 2007 (falls toward plantarflexion) — from memory; verify"),
+    Action("ankle_dorsiflexion", "right_ankle.z", +1, "right_ankle", "dorsiflexion", 0.0, (-30, 20, 5), {},
+           "supine, knee extended, ankle neutral (0°)", 0.5, (0.35, 0.7),
+           "approx.: Harbo et al. 2012; Anderson et al. 2007 — from memory; verify"),
+    Action("shoulder_abduction", "right_shoulder.x", -1, "right_shoulder", "abduction", 45.0, (0, 160, 5),
+           {}, "seated, elbow extended, 45° abduction (frontal plane)", 0.8, (0.55, 1.1),
+           "approx.: Holzbaur et al. 2007 J Biomech 40:2442 (moment-generating capacity, upper limb); "
+           "Harbo et al. 2012 — from memory; verify"),
+    Action("shoulder_flexion", "right_shoulder.z", +1, "right_shoulder", "flexion", 45.0, (0, 160, 5),
+           {}, "seated, elbow extended, 45° flexion (sagittal plane)", 0.9, (0.6, 1.2),
+           "approx.: Holzbaur et al. 2007; Harbo et al. 2012 — from memory; verify"),
+    Action("elbow_flexion", "right_elbow", +1, "right_elbow", "flexion", 90.0, (0, 140, 5), {},
+           "seated, shoulder 0°, elbow 90°, forearm supinated", 0.8, (0.55, 1.1),
+           "approx.: Holzbaur et al. 2007 (elbow 90°); Harbo et al. 2012 — from memory; verify"),
+    Action("elbow_extension", "right_elbow", -1, "right_elbow", "flexion", 90.0, (0, 140, 5), {},
+           "seated, shoulder 0°, elbow 90°", 0.6, (0.4, 0.85),
+           "approx.: Holzbaur et al. 2007 (elbow 90°); Harbo et al. 2012 — from memory; verify"),
+)
+ACTION_BY_NAME = {a.name: a for a in ACTIONS}
+CAPACITY_TOLERANCE = 0.35  # issue 15: within ±35% of the published value
+
+
+def pose_from_angles(character: Character, angles: dict) -> list:
+    """Joint coordinates (rest pose elsewhere) from anatomical angles {joint: {angle: degrees}}, right side."""
+    spec = character.spec
+    q = rest_pose(spec)
+    names = [j.name for j in spec.actuated_joints]
+    for joint, a in angles.items():
+        i = names.index(joint)
+        if spec.actuated_joints[i].kind == "revolute":
+            q[i] = REVOLUTE_FLEXION_SIGN[joint] * np.radians(a.get("flexion", 0.0))
+            continue
+        quat = np.array([0, 0, 0, 1.0])
+        for key in ("flexion", "abduction", "internal_rotation", "dorsiflexion"):  # intrinsic order
+            if a.get(key):
+                axis_i, sgn = ANGLE_AXES[key]
+                axis = np.zeros(3)
+                axis[axis_i] = 1.0
+                quat = quat_mul(quat, axis_angle_to_quat(axis, sgn * np.radians(a[key])))
+        q[i] = quat
+    return q
+
+
+def _layer_at(character: Character, layer, angles: dict):
+    q = pose_from_angles(character, angles)
+    pos, rot = forward_kinematics(character.spec, np.zeros(3), np.array([0, 0, 0, 1.0]), q)
+    G, length = layer.moment_arms(pos, rot)
+    return G, layer.muscle_state(length, 0.0)  # dt 0: no velocity (f_v = 1); the layer's state is untouched
+
+
+def joint_capacity_n_m(character: Character, layer, dof: str, sign: int, angles: dict,
+                       members: list[str] | None = None, passive: bool = True, net: bool = False) -> float:
+    """Max isometric moment (N·m, at the file's calibration) of `sign` about `dof` at the pose `angles`.
+
+    Every muscle with sign·G > 0 (of `members`, default all) fully activated (f_l at the pose, f_v = 1),
+    plus, with `passive`, the net passive moment of all muscles. `net=True`: all `members` fully activated
+    whatever their direction (the group's own net moment), no passive.
+    """
+    G, st = _layer_at(character, layer, angles)
+    k = character.spec.dof_names.index(dof)
+    arm = sign * G[k]
+    names = character.muscle_names
+    sel = np.ones(len(names), bool) if members is None else np.isin(names, members)
+    active = arm * st.active_capacity_n
+    if net:
+        return float(active[sel].sum())
+    out = float(active[sel & (arm > 0)].sum())
+    if passive:
+        out += float((arm * st.passive_n).sum())
+    return out
+
+
+def _angles_for(action: Action, angle_deg: float) -> dict:
+    angles = {j: dict(v) for j, v in action.posture.items()}
+    angles.setdefault(action.joint, {})[action.angle] = float(angle_deg)
+    return angles
+
+
+def _has_humanoid_dofs(character: Character) -> bool:
+    dofs = set(character.spec.dof_names)
+    joints = {j.name for j in character.spec.actuated_joints}
+    return all(a.dof in dofs and a.joint in joints for a in ACTIONS)
+
+
+def capacities(character: Character) -> dict:
+    """Capacity per kg (calibration 1) of the named actions at their published test angle, the angle-torque
+    curves, and the shoulder_abductors group's own net moment over 0-160° elevation."""
+    if not _has_humanoid_dofs(character):
+        return {"capacity_note": f"{character.name}: not the humanoid's joints; capacities not computed"}
+    layer = character.muscle_layer()
+    per_kg = 1.0 / (character.muscles.calibration / CAPACITY_CALIBRATION) / character.spec.mass_kg
+    cap, curves, details = {}, {}, {}
+    for a in ACTIONS:
+        v = joint_capacity_n_m(character, layer, a.dof, a.sign, _angles_for(a, a.test_angle_deg)) * per_kg
+        cap[a.name] = v
+        lo, hi, step = a.curve_deg
+        angles = np.arange(lo, hi + 1e-9, step, dtype=float)
+        curves[a.name] = {"joint": a.joint, "angle": a.angle, "angles_deg": angles.tolist(),
+                          "capacity_nm_per_kg": [joint_capacity_n_m(character, layer, a.dof, a.sign,
+                                                                    _angles_for(a, t)) * per_kg for t in angles]}
+        details[a.name] = {"dof": a.dof, "sign": a.sign, "joint": a.joint, "angle": a.angle,
+                           "test_angle_deg": a.test_angle_deg, "posture": a.posture_text,
+                           "published_nm_per_kg": a.published_nm_per_kg, "published_range": list(a.published_range),
+                           "ratio": v / a.published_nm_per_kg, "source": a.source}
+    sa = ACTION_BY_NAME["shoulder_abduction"]
+    members = character.resolve("shoulder_abductors", "right") if "shoulder_abductors" in character.groups else []
+    elev = np.arange(0.0, 160.0 + 1e-9, 10.0)
+    group = {"group": "shoulder_abductors", "action": sa.name, "members": members, "angles_deg": elev.tolist(),
+             "net_nm_per_kg": [joint_capacity_n_m(character, layer, sa.dof, sa.sign, _angles_for(sa, t),
+                                                  members=members, net=True) * per_kg for t in elev]}
+    return {"capacity_nm_per_kg": cap, "curves": curves, "capacity_details": details,
+            "shoulder_abductors_alone": group,
+            "capacity_definition": (
+                "maximum isometric joint moment per body mass, right side, at calibration 1 (f0 / the muscle "
+                f"file's calibration {character.muscles.calibration:g}): every muscle acting in the action's "
+                "direction fully activated at the pose (force-length at the pose, no velocity), plus the net "
+                "passive moment of all muscles; other joints at the stated test posture, rest pose elsewhere")}
+
+
+def write_capacity_plots(check: dict, out_dir) -> list:
+    """PNG per action (and all.png): the angle-torque curve, the published value and range at its test
+    angle, and the ±35% band; shoulder abduction also shows the shoulder_abductors group alone."""
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    curves, details = check.get("curves", {}), check.get("capacity_details", {})
+    group = check.get("shoulder_abductors_alone")
+
+    def draw(ax, name):
+        c, d = curves[name], details[name]
+        ax.plot(c["angles_deg"], c["capacity_nm_per_kg"], "-", color="C0", label="model (calibration 1)")
+        pub, (lo, hi), t = d["published_nm_per_kg"], d["published_range"], d["test_angle_deg"]
+        ax.axhspan(pub * (1 - CAPACITY_TOLERANCE), pub * (1 + CAPACITY_TOLERANCE), color="C1", alpha=0.12,
+                   label="published ±35%")
+        ax.errorbar([t], [pub], yerr=[[pub - lo], [hi - pub]], fmt="o", color="C1", capsize=4,
+                    label="published (approx.)")
+        ax.plot([t], [check["capacity_nm_per_kg"][name]], "s", color="C0")
+        if name == "shoulder_abduction" and group:
+            ax.plot(group["angles_deg"], group["net_nm_per_kg"], "--", color="C2", label="shoulder_abductors alone")
+        ax.axhline(0, color="0.6", lw=0.6)
+        ax.set_title(name.replace("_", " "), fontsize=9)
+        ax.set_xlabel(f"{c['joint'].replace('right_', '')} {c['angle'].replace('_', ' ')} (deg)", fontsize=8)
+        ax.set_ylabel("N·m/kg", fontsize=8)
+        ax.tick_params(labelsize=7)
+
+    written = []
+    for name in curves:
+        fig = Figure(figsize=(5, 3.4))
+        ax = fig.add_subplot(111)
+        draw(ax, name)
+        ax.legend(fontsize=7)
+        ax.text(0.01, 0.01, details[name]["posture"], transform=ax.transAxes, fontsize=6, color="0.4")
+        fig.tight_layout()
+        p = out / f"capacity_{name}.png"
+        FigureCanvasAgg(fig).print_png(str(p))
+        written.append(p)
+    if curves:
+        fig = Figure(figsize=(14, 10))
+        n = len(curves)
+        for i, name in enumerate(curves):
+            draw(fig.add_subplot(4, (n + 3) // 4, i + 1), name)
+        fig.tight_layout()
+        p = out / "capacity_all.png"
+        FigureCanvasAgg(fig).print_png(str(p))
+        written.append(p)
+    return written
