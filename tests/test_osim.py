@@ -249,9 +249,17 @@ def test_emg_envelope_finds_the_burst():
 # the real trial through OpenSim (once per session)
 
 
+def session_osim_cache(tmp_path_factory):
+    """One OpenSim cache per test session, shared by the test_osim* modules (results are keyed by
+    the content hash of their inputs, so the first module to need them runs the pipeline)."""
+    d = tmp_path_factory.getbasetemp() / "opensim_cache"
+    d.mkdir(exist_ok=True)
+    return d
+
+
 @pytest.fixture(scope="session")
 def osim_cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("opensim_cache")
+    return session_osim_cache(tmp_path_factory)
 
 
 @pytest.fixture(scope="session")

@@ -4,6 +4,8 @@
                                         gait cycle, joint angles and moments per kg, EMG envelopes
     deficit validate muscles [--json]   the Rajagopal model's moment arms and max isometric joint
                                         torques beside the humanoid's (the anatomy oracle)
+    deficit validate walk [--json]      deficit's healthy walk beside the measured one: joint
+                                        moments per kg and activations vs EMG over the gait cycle
 
 Both need OpenSim (`pip install 'deficit[opensim]'`) and the shared reference folder; without
 either they end with one line and exit code 2.
@@ -106,3 +108,39 @@ def muscles_cmd(
         return
     for line in format_table(r):
         say(line)
+
+
+@app.command("walk")
+def walk_cmd(
+    as_json: bool = typer.Option(False, "--json", help="Print every number (cycles as 101 points) as JSON."),
+    seed: int = typer.Option(0, "--seed", help="Seed of deficit's walk (an integer >= 0)."),
+    duration: float = typer.Option(10.0, "--duration", help="Simulated seconds of deficit's walk (cycles after "
+                                   "the first second are averaged; > 1.5, at most 600)."),
+    ref: Optional[Path] = typer.Option(None, "--ref", help=_REF_HELP),
+    cache: Optional[Path] = typer.Option(None, "--cache", help="Cache folder for OpenSim results "
+                                         "(default $DEFICIT_OPENSIM_CACHE or ~/.cache/deficit/opensim)."),
+):
+    """deficit's healthy walk (100 %) beside the measured trial: per joint the RMS difference of the
+    gait-cycle moments (N·m/kg) and the share of the cycle within ±0.35 N·m/kg; per EMG channel the
+    on/off agreement and overlap and the correlation of our activations with the envelope.
+
+    Example: deficit validate walk --duration 10 --json > walk_vs_measured.json
+    """
+    from deficit.osim import require_opensim
+    from deficit.osim.walk import format_walk, walk_report
+
+    from ._common import fail, finite_number, say
+
+    if seed < 0:
+        fail(f"--seed {seed}: expected an integer >= 0")
+    finite_number(duration, "--duration", low=1.5, low_open=True, high=600.0, what="duration in s")
+    require_opensim()
+    r = walk_report(ref, cache, seed=seed, duration_s=duration)
+    if as_json:
+        typer.echo(_dump(r))
+    else:
+        for line in format_walk(r):
+            say(line)
+        say(f"({r['seconds'].get('total', r['seconds'].get('simulation', 0)):.1f} s)")
+    if "error" in r:
+        raise typer.Exit(1)
