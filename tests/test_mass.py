@@ -495,13 +495,13 @@ def test_mass_sweep_runs_end_to_end(mass, tmp_path):
 
     out = tmp_path / "sweep"
     r = subprocess.run([sys.executable, "-c", "from deficit.cli import main; main()", "sweep", "--model", f"mass:{REF}", "--motion", "walk",
-                        "--group", "gluteus_medius", "--seeds", "1", "--duration", "0.25", "--workers", "1",
+                        "--group", "gluteus_medius", "--levels", "1,0.4", "--seeds", "1", "--duration", "0.25", "--workers", "1",
                         "--out", str(out), "--json"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     import pandas as pd
 
     df = pd.read_parquet(out / "episodes.parquet")
-    assert sorted(df["level"]) == [0.2, 0.4, 0.6, 0.8, 1.0]
+    assert sorted(df["level"]) == [0.4, 1.0]  # two levels: each MASS episode costs ~5 s of set-up
     assert set(df["muscles"].iloc[0].split(";")) == set(mass.resolve("gluteus_medius"))  # MASS's 8 units
     assert not df["fall_reason"].astype(str).str.startswith("error").any(), df["fall_reason"].tolist()
     man = json.loads((out / "manifest.json").read_text())
