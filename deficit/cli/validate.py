@@ -6,6 +6,7 @@
                                         torques beside the humanoid's (the anatomy oracle)
     deficit validate walk [--json]      deficit's healthy walk beside the measured one: joint
                                         moments per kg and activations vs EMG over the gait cycle
+    deficit validate capacity [--json]  OpenSim Static Optimization with reserves per weakened group
 
 Both need OpenSim (`pip install 'deficit[opensim]'`) and the shared reference folder; without
 either they end with one line and exit code 2.
@@ -144,3 +145,42 @@ def walk_cmd(
         say(f"({r['seconds'].get('total', r['seconds'].get('simulation', 0)):.1f} s)")
     if "error" in r:
         raise typer.Exit(1)
+
+
+@app.command("capacity")
+def capacity_cmd(
+    as_json: bool = typer.Option(False, "--json", help="Print every number as JSON."),
+    ref: Optional[Path] = typer.Option(None, "--ref", help=_REF_HELP),
+    cache: Optional[Path] = typer.Option(None, "--cache", help="Cache folder for OpenSim results "
+                                         "(default $DEFICIT_OPENSIM_CACHE or ~/.cache/deficit/opensim)."),
+    step: int = typer.Option(4, "--step", help="Solve every STEP-th frame of the 100 Hz IK (1: all; 4: the "
+                             "default, 25 Hz)."),
+):
+    """OpenSim's Static Optimization as an external capacity check: per walking group (both sides),
+    the first strength level (80, 60, 40, 20 %) at which SO needs reserve moments with an RMS over the
+    gait cycle above 5 % of the healthy peak joint moment. Cached per run; cold: a few minutes.
+
+    Example: deficit validate capacity --json > so_capacity.json
+    """
+    from deficit.osim import require_opensim
+    from deficit.osim.capacity import capacity_report, format_capacity
+
+    from ._common import fail, say
+
+    if not 1 <= step <= 20:
+        fail(f"--step {step}: expected an integer from 1 to 20")
+    require_opensim()
+
+    def progress(row):
+        if not as_json:
+            g = row["group"] or "healthy"
+            cached = " [cached]" if row["cached"] else f", {row['seconds']:.0f} s"
+            say(f"  SO {g} {100 * row['level']:.0f} %: reserve RMS {100 * row['max_ratio']:.2f} % of peak "
+                f"({row['worst_coordinate']}){cached}")
+
+    r = capacity_report(ref, cache, step=step, progress=progress)
+    if as_json:
+        typer.echo(_dump(r))
+        return
+    for line in format_capacity(r):
+        say(line)

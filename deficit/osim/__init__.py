@@ -5,6 +5,9 @@
     deficit.osim.pipeline    scale, IK, ID of the shared trial in OpenSim, cached by content hash
     deficit.osim.gait        gait cycle, joint angles/moments per kg, EMG envelopes (the report)
     deficit.osim.oracle      moment arms and max isometric torque: Rajagopal (OpenSim) vs deficit
+    deficit.osim.walk        deficit's healthy walk vs the measured one (moments, activations vs EMG)
+    deficit.osim.capacity    OpenSim Static Optimization with reserves per weakened group (§4)
+    deficit.osim.export      a stored episode as OpenSim .sto (activations) / .mot (kinematics)
 
 `opensim` (the PyPI wheel, `pip install deficit[opensim]`) is imported lazily through
 `require_opensim()`: without it only the commands that run OpenSim fail, with one line
