@@ -1,5 +1,5 @@
-"""Silence the C-level stdout chatter of pybullet (build time, URDF warnings) so that machine-readable
-output (--json) stays parseable."""
+"""Silence the C-level stdout chatter of pybullet (build time, URDF warnings) and OpenSim (model
+summaries) so that machine-readable output (--json) stays parseable."""
 from __future__ import annotations
 
 import contextlib
@@ -8,8 +8,9 @@ import sys
 
 
 @contextlib.contextmanager
-def quiet_c_stdout():
-    """Redirect file descriptor 1 (and 2) to /dev/null for the duration of the block."""
+def quiet_c_stdout(log: str | os.PathLike | None = None):
+    """Redirect file descriptors 1 and 2 to /dev/null (or append them to the file `log`) for the
+    duration of the block."""
     try:
         sys.stdout.flush()
         sys.stderr.flush()
@@ -17,17 +18,17 @@ def quiet_c_stdout():
     except (OSError, ValueError):  # no real fds (e.g. some test runners)
         yield
         return
-    devnull = os.open(os.devnull, os.O_WRONLY)
+    sink = os.open(os.devnull if log is None else os.fspath(log), os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     try:
-        os.dup2(devnull, 1)
-        os.dup2(devnull, 2)
+        os.dup2(sink, 1)
+        os.dup2(sink, 2)
         yield
     finally:
         sys.stdout.flush()
         sys.stderr.flush()
         os.dup2(fds[0], 1)
         os.dup2(fds[1], 2)
-        for fd in fds + [devnull]:
+        for fd in fds + [sink]:
             os.close(fd)
 
 

@@ -26,8 +26,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
-import tempfile
 import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -97,7 +95,7 @@ def so_model(osim, scaled: Path, group: str | None, level: float, out: Path) -> 
 def run_so(res, ref: Path, cycle: tuple[float, float], group: str | None, level: float,
            step: int = STEP_INTERVAL) -> tuple[Path, dict]:
     """One StaticOptimization run (cached); returns (force .sto, info)."""
-    from .pipeline import _captured_output, _rel
+    from .pipeline import _rel, staged_dir
 
     tag = "healthy" if group is None else f"{group}_{round(100 * level)}"
     h = hashlib.sha256(json.dumps([SO_VERSION, res.info.get("hash"), [round(c, 4) for c in cycle], group,
@@ -107,49 +105,36 @@ def run_so(res, ref: Path, cycle: tuple[float, float], group: str | None, level:
     if (out / "done.json").is_file() and force.is_file():
         return force, json.loads((out / "done.json").read_text()) | {"cached": True}
     osim = require_opensim()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{tag}.", dir=out.parent))
-    cwd = os.getcwd()
     t = time.perf_counter()
-    try:
-        os.chdir(work)
-        with _captured_output(work / "opensim.log"):
-            so_model(osim, res.scaled_model, group, level, work / "model.osim")
-            _write_loads(res.dir / "grf.xml", work / "grf.xml", ref / "walk" / "grf_walk.mot", res.ik_mot)
-            tool = osim.AnalyzeTool()
-            tool.setName("so")
-            tool.setModelFilename("model.osim")
-            tool.setCoordinatesFileName(_rel(res.ik_mot, work))
-            tool.setLowpassCutoffFrequency(6.0)
-            tool.setExternalLoadsFileName("grf.xml")
-            tool.setInitialTime(cycle[0])
-            tool.setFinalTime(cycle[1])
-            tool.setResultsDir(".")
-            tool.setSolveForEquilibrium(True)
-            so = osim.StaticOptimization()
-            so.setStartTime(cycle[0])
-            so.setEndTime(cycle[1])
-            so.setStepInterval(int(step))
-            so.setUseMusclePhysiology(True)
-            so.setActivationExponent(2.0)
-            so.setConvergenceCriterion(1e-4)
-            so.setMaxIterations(200)
-            tool.getAnalysisSet().cloneAndAppend(so)
-            tool.printToXML("so_setup.xml")
-            osim.AnalyzeTool("so_setup.xml").run()
-        os.chdir(cwd)
+    with staged_dir(out, tag) as work:
+        so_model(osim, res.scaled_model, group, level, work / "model.osim")
+        _write_loads(res.dir / "grf.xml", work / "grf.xml", ref / "walk" / "grf_walk.mot", res.ik_mot)
+        tool = osim.AnalyzeTool()
+        tool.setName("so")
+        tool.setModelFilename("model.osim")
+        tool.setCoordinatesFileName(_rel(res.ik_mot, work))
+        tool.setLowpassCutoffFrequency(6.0)
+        tool.setExternalLoadsFileName("grf.xml")
+        tool.setInitialTime(cycle[0])
+        tool.setFinalTime(cycle[1])
+        tool.setResultsDir(".")
+        tool.setSolveForEquilibrium(True)
+        so = osim.StaticOptimization()
+        so.setStartTime(cycle[0])
+        so.setEndTime(cycle[1])
+        so.setStepInterval(int(step))
+        so.setUseMusclePhysiology(True)
+        so.setActivationExponent(2.0)
+        so.setConvergenceCriterion(1e-4)
+        so.setMaxIterations(200)
+        tool.getAnalysisSet().cloneAndAppend(so)
+        tool.printToXML("so_setup.xml")
+        osim.AnalyzeTool("so_setup.xml").run()
         if not (work / force.name).is_file():
             raise RuntimeError(f"OpenSim's StaticOptimization wrote no {force.name} (log: {work / 'opensim.log'})")
         info = {"group": group, "level": level, "step_interval": step, "seconds": round(time.perf_counter() - t, 2)}
         (work / "done.json").write_text(json.dumps(info))
         (work / "model.osim").unlink(missing_ok=True)  # 1 MB each; rebuilt from the scaled model on demand
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(work, out)
-    finally:
-        os.chdir(cwd)
-        if work.exists():
-            shutil.rmtree(work, ignore_errors=True)
     return force, info | {"cached": False}
 
 

@@ -21,17 +21,18 @@ OpenSim version: <cache>/<hash16>/ holds scaled.osim, ik.mot, id.sto, and done.j
 """
 from __future__ import annotations
 
-import hashlib
 import contextlib
+import hashlib
 import json
 import os
-import sys
 import shutil
 import tempfile
 import time
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
+
+from deficit._quiet import quiet_c_stdout
 
 from . import cache_root, reference_dir, require_opensim
 
@@ -168,27 +169,6 @@ def _marker_rms(work: Path) -> float | None:
     return None
 
 
-@contextlib.contextmanager
-def _captured_output(log: Path):
-    """OpenSim's C++ side prints model summaries on stdout (not through its Logger): send file
-    descriptors 1 and 2 to `log` while the tools run, so `--json` output stays parseable."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    saved = os.dup(1), os.dup(2)
-    with open(log, "ab") as fh:
-        os.dup2(fh.fileno(), 1)
-        os.dup2(fh.fileno(), 2)
-        try:
-            yield
-        finally:
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os.dup2(saved[0], 1)
-            os.dup2(saved[1], 2)
-            os.close(saved[0])
-            os.close(saved[1])
-
-
 VARIANTS = ("scaled", "unscaled")
 
 
@@ -211,17 +191,28 @@ def run_pipeline(ref: str | os.PathLike | None = None, cache: str | os.PathLike 
         if all((out / f).is_file() for f in ("scaled.osim", "ik.mot", "id.sto")):
             return PipelineResult(out, out / "scaled.osim", out / "ik.mot", out / "id.sto", info, cached=True)
     osim = require_opensim()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{key}.", dir=out.parent))
     info: dict = {"hash": key, "variant": variant, "pipeline_version": PIPELINE_VERSION, "opensim": osim.__version__,
                   "reference": str(ref), "seconds": {}}
+    with staged_dir(out, key) as work:
+        _run_steps(osim, ref, work, variant, info)
+        (work / "done.json").write_text(json.dumps(info, indent=1))
+    return PipelineResult(out, out / "scaled.osim", out / "ik.mot", out / "id.sto", info, cached=False)
+
+
+@contextlib.contextmanager
+def staged_dir(out: Path, prefix: str):
+    """A fresh folder beside `out`, the current directory during the block (relative paths then mean
+    the same to every OpenSim tool: setup folder = cwd), with OpenSim's C++ output appended to its
+    opensim.log; when the block ends without error the folder atomically becomes `out` (a cache
+    entry is never half written), else it is removed."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{prefix}.", dir=out.parent))
     cwd = os.getcwd()
     try:
-        os.chdir(work)  # relative paths mean the same to every tool (setup folder = cwd)
-        with _captured_output(work / "opensim.log"):
-            _run_steps(osim, ref, work, variant, info)
+        os.chdir(work)
+        with quiet_c_stdout(work / "opensim.log"):
+            yield work
         os.chdir(cwd)
-        (work / "done.json").write_text(json.dumps(info, indent=1))
         if out.exists():
             shutil.rmtree(out)
         os.replace(work, out)
@@ -229,7 +220,6 @@ def run_pipeline(ref: str | os.PathLike | None = None, cache: str | os.PathLike 
         os.chdir(cwd)
         if work.exists():
             shutil.rmtree(work, ignore_errors=True)
-    return PipelineResult(out, out / "scaled.osim", out / "ik.mot", out / "id.sto", info, cached=False)
 
 
 def _run_steps(osim, ref: Path, work: Path, variant: str, info: dict) -> None:
