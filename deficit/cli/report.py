@@ -1,4 +1,5 @@
-"""`deficit report RESULTS_DIR [-o report.html] [--json]`: thin wrapper of deficit.report.html."""
+"""`deficit report RESULTS_DIR [-o report.html] [--json] [--gait]`: thin wrapper of deficit.report.html
+(--gait: deficit.report.gait's section, the healthy walk beside OpenSim's measured one)."""
 from __future__ import annotations
 
 import json
@@ -47,6 +48,16 @@ def report(
     json_output: bool = typer.Option(
         False, "--json", help="Print a JSON summary (paths, figures, tolerance rows) to stdout.",
     ),
+    gait: bool = typer.Option(
+        False, "--gait", help="Add the section 'Healthy walk vs a measured walk (OpenSim)': the results' 100 % "
+                              "walk episode re-simulated (else the built-in walk, 10 s, seed 0) beside the measured "
+                              "trial (moments, activations vs EMG, `deficit validate walk`'s numbers, in --json under "
+                              "'gait'). Needs OpenSim and the shared reference; without them the section says so.",
+    ),
+    ref: Optional[Path] = typer.Option(None, "--ref", help="With --gait: the OpenSim reference folder (default "
+                                       "$DEFICIT_OPENSIM_REF or ../shared/reference/opensim)."),
+    cache: Optional[Path] = typer.Option(None, "--cache", help="With --gait: the OpenSim cache folder (default "
+                                         "$DEFICIT_OPENSIM_CACHE or ~/.cache/deficit/opensim)."),
 ) -> None:
     """Build a self-contained HTML report from stored sweep results (never re-simulates).
 
@@ -57,12 +68,22 @@ def report(
     from ..report.html import render_report
 
     dest = report_path(results_dir, output)
+    extra, section = None, None
+    if gait:
+        from ..report.gait import gait_section
+
+        if not results_dir.is_dir():
+            fail(f"{results_dir}: no such results directory")
+        section = gait_section(results_dir, dest, ref=ref, cache=cache)
+        extra = [section.as_extra()]
     try:
-        out = render_report(results_dir, dest)
+        out = render_report(results_dir, dest, extra_sections=extra)
     except FileNotFoundError as exc:
         fail(C.os_error_message(exc) if exc.filename else str(exc).strip('"'))
     except OSError as exc:
         fail(C.os_error_message(exc))
+    if section is not None:
+        out.summary["gait"] = _finite(section.data) if section.data is not None else {"unavailable": section.note}
     if json_output:
         typer.echo(json.dumps(out.summary, indent=2))
         return
@@ -71,3 +92,16 @@ def report(
           f"{s['experiments']} experiments, {len(out.figures)} figures in {out.files_dir})")
     for warning in s["warnings"]:
         C.warn(warning)
+    if section is not None:
+        C.say(f"gait section: {section.note}")
+
+
+def _finite(x):
+    """NaN -> None (JSON null), as `deficit validate --json` writes them."""
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    if isinstance(x, float) and x != x:
+        return None
+    return x

@@ -7,7 +7,9 @@ writes `out_html` (default RESULTS_DIR/report.html) and, beside it, a folder
 PNGs as base64 data URIs and inlines its CSS: it makes no network request and can be mailed.
 
 `extra_sections` is a list of (title, html) placed first (the thesis comparison uses it); the
-html is inserted as is, so the caller escapes what it builds.
+html is inserted as is, so the caller escapes what it builds. An entry may be (title, html, figures)
+with figures (plots.Plot) the section wrote into <stem>_files/: they are kept there and listed
+(deficit.report.gait's section is one).
 """
 from __future__ import annotations
 
@@ -184,6 +186,9 @@ def render_report(results_dir: str | Path, out_html: str | Path | None = None,
             "failures": table_html(m_fail, digits=2) if len(m_fail) else None,
         })
 
+    extra = [tuple(s) for s in (extra_sections or [])]
+    for s in extra:
+        figures.extend(s[2] if len(s) > 2 else [])
     # figures of an earlier report into the same folder that this one did not redraw
     current = {p.png.name for p in figures} | {p.svg.name for p in figures}
     for stale in list(files_dir.glob("*.png")) + list(files_dir.glob("*.svg")):
@@ -209,8 +214,8 @@ def render_report(results_dir: str | Path, out_html: str | Path | None = None,
         "levels": [T.level_percent(lv) for lv in levels],
         "tol_source": tol_source,
         "comp_unit": comp_unit,
-        "extra_sections": [{"title": t, "id": f"extra-{i}", "html": Markup(h)}
-                           for i, (t, h) in enumerate(extra_sections or [])],
+        "extra_sections": [{"title": s[0], "id": f"extra-{i}", "html": Markup(s[1])}
+                           for i, s in enumerate(extra)],
         "motions": motions,
         "groups": table_html(groups_df) if len(groups_df) else None,
         "warnings": warnings,
@@ -234,11 +239,12 @@ def render_report(results_dir: str | Path, out_html: str | Path | None = None,
 
 
 def build_report(results_dir: str | Path, out_html: str | Path | None = None,
-                 extra_sections: list[tuple[str, str]] | None = None) -> Path:
+                 extra_sections: list[tuple] | None = None) -> Path:
     """Write the HTML report of a results directory; returns the page's path.
 
     results_dir: a sweep's output (complete or in progress). out_html: default
     RESULTS_DIR/report.html; figures and CSV tables go to <stem>_files/ beside it.
-    extra_sections: (title, html) pairs shown first, html inserted unescaped.
+    extra_sections: (title, html) pairs shown first, html inserted unescaped; or (title, html,
+    figures), e.g. deficit.report.gait.gait_section(results_dir, out_html).as_extra().
     """
     return render_report(results_dir, out_html, extra_sections).html
