@@ -37,7 +37,9 @@ def _summary_table(summary):
 
     tol = summary.tolerance
     levels = [c[len("frames_"):] for c in tol.columns if c.startswith("frames_")]
-    table = Table(title=Text(_summary_title(summary)))  # Text: paths and names shown verbatim, never markup
+    rule = str(tol["rule"].iloc[0]) if "rule" in tol.columns and len(tol) else ""
+    title = _summary_title(summary) + (f"\ntolerated: success {rule.replace('rate', 'rate ')}" if rule else "")
+    table = Table(title=Text(title))  # Text: paths and names shown verbatim, never markup
     for col in ("motion", "target", "side", "tolerated", "first failing"):
         table.add_column(col)
     for lab in levels:
@@ -52,6 +54,8 @@ def _summary_table(summary):
             else:
                 fr = "-" if math.isnan(f) else f"{f:.0f}"
                 cells.append(f"{int(s)}/{int(r['seeds'])} ({fr})")
+        if "monotone" in tol.columns and not bool(r["monotone"]):
+            cells[3] += " (non-monotone)"
         if "errors" in tol.columns and int(r.get("errors", 0) or 0):
             cells[3] += f" (incomplete: {int(r['errors'])} error)"
         table.add_row(*[Text(c) for c in cells])
@@ -100,6 +104,7 @@ def sweep(
     config: Annotated[Optional[Path], typer.Option("--config", "-c", help="Experiment YAML; flags override it.")] = None,
     scheduler: Annotated[Optional[str], typer.Option("--scheduler", help="Dask scheduler address tcp://HOST:PORT instead of local workers.")] = None,
     duration: Annotated[Optional[float], typer.Option("--duration", help="Simulated seconds per episode (default: clip + hold).")] = None,
+    tolerate_rate: Annotated[Optional[float], typer.Option("--tolerate-rate", help="A level is tolerated when at least this fraction of its seeds succeed, in (0, 1] (default 0.8; 1 = all seeds). Analysis only: changing it on a finished sweep reruns nothing.")] = None,
     episode_timeout: Annotated[Optional[float], typer.Option("--episode-timeout", help="Wall s after which a local episode is recorded as error:Timeout (retried on resume).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout (progress goes to stderr).")] = False,
     episode_fn: Annotated[Optional[str], typer.Option("--episode-fn", hidden=True)] = None,
@@ -145,7 +150,8 @@ def sweep(
                 fail(f"--levels: {e}")
         exp = load_experiment(config) if config is not None else None
         exp = apply_overrides(exp, motions=motion, groups=group, muscles=muscle, together=together, side=side,
-                              levels=lv, seeds=seeds, policy=policy, model=model, duration_s=duration)
+                              levels=lv, seeds=seeds, policy=policy, model=model, duration_s=duration,
+                              tolerate_rate=tolerate_rate)
         character = _load_ref(character_ref)() if character_ref else load_character(exp.model)
         plan = expand(exp, character)
         if out is None:

@@ -234,6 +234,9 @@ class Experiment(BaseModel):
     duration_s: float | None = Field(None, gt=0, allow_inf_nan=False)
     thresholds: Thresholds = Field(default_factory=Thresholds)
     options: dict[str, Any] = Field(default_factory=dict)
+    # analysis, not episodes (not in the fingerprint): a level is tolerated when at least this
+    # fraction of its seeds succeed (deficit.experiments.tolerance; 1.0 = all seeds)
+    tolerate_rate: float = Field(0.8, gt=0, le=1, allow_inf_nan=False)
 
     @field_validator("motions", mode="before")
     @classmethod
@@ -292,7 +295,7 @@ class Experiment(BaseModel):
 # the `deficit sweep` flag that sets each experiment field (errors about flag values name the flag)
 FIELD_FLAGS = {"motions": "--motion", "groups": "--group", "muscles": "--muscle", "together": "--together",
                "side": "--side", "levels": "--levels", "seeds": "--seeds", "policy": "--policy",
-               "model": "--model", "duration_s": "--duration"}
+               "model": "--model", "duration_s": "--duration", "tolerate_rate": "--tolerate-rate"}
 
 
 def _format_validation_error(err: ValidationError, source: str, flags: bool = False) -> str:
@@ -365,6 +368,7 @@ def apply_overrides(
     policy: str | None = None,
     model: str | None = None,
     duration_s: float | None = None,
+    tolerate_rate: float | None = None,
     base_dir: str | os.PathLike | None = None,
 ) -> Experiment:
     """The experiment with command-line flags applied (None/empty = not given).
@@ -408,6 +412,8 @@ def apply_overrides(
         per_motion_clear.append("duration_s")
     if model is not None:
         data["model"] = model
+    if tolerate_rate is not None:
+        data["tolerate_rate"] = tolerate_rate
     for m in data["motions"]:
         for k in per_motion_clear:
             m[k] = None

@@ -33,7 +33,7 @@ from deficit.experiments.layout import (
 )
 from deficit.experiments.plan import SweepPlan
 from deficit.experiments.provenance import changed_files, files_hashes, git_commit, library_versions, utc_now
-from deficit.experiments.tolerance import is_error_reason, tolerance_table
+from deficit.experiments.tolerance import DEFAULT_TOLERATE_RATE, is_error_reason, tolerance_table
 from deficit.sim.records import RESULT_SCHEMA_VERSION, EpisodeConfig, EpisodeResult, result_to_row, rows_to_frame
 
 def store_result(out: Path, result: EpisodeResult, err: str, groups: Sequence[str]) -> dict[str, Any]:
@@ -65,7 +65,8 @@ def consolidate(out_dir: str | os.PathLike, *, finalize: bool = False):
 
 
 def write_tables(out: Path, configs: Sequence[EpisodeConfig], groups: Sequence[str],
-                  rows_by_id: Mapping[str, dict], *, finalize: bool = False):
+                  rows_by_id: Mapping[str, dict], *, finalize: bool = False,
+                  tolerate_rate: float = DEFAULT_TOLERATE_RATE):
     ids = [c.episode_id() for c in configs]
     rows = [rows_by_id[i] for i in ids if i in rows_by_id]
     df = rows_to_frame(rows, groups)
@@ -74,7 +75,7 @@ def write_tables(out: Path, configs: Sequence[EpisodeConfig], groups: Sequence[s
         good = df[df["clip_frames"] > 0].groupby("motion")["clip_frames"].max()
         fill = (df["clip_frames"] == 0) & df["motion"].isin(good.index)
         df.loc[fill, "clip_frames"] = df.loc[fill, "motion"].map(good).astype("int64")
-    tol = tolerance_table(df, configs)
+    tol = tolerance_table(df, configs, tolerate_rate)
     errors = {r["episode_id"]: r.get("_error", "") for r in rows if r.get("_error")}
     atomic_write_json(out / ERRORS, errors)
     atomic_write_parquet(out / "episodes.parquet", df)

@@ -43,7 +43,7 @@ from deficit.experiments.store import (
     store_result,
     write_tables,
 )
-from deficit.experiments.tolerance import baseline_failures, is_error_reason
+from deficit.experiments.tolerance import DEFAULT_TOLERATE_RATE, baseline_failures, is_error_reason, level_percent
 from deficit.sim.records import REASON_DIVERGED, REASON_ERROR_PREFIX
 
 __all__ = ["DEFAULT_EPISODE_FN", "CONSOLIDATE_EVERY_S", "SweepSummary", "run_sweep"]
@@ -135,6 +135,7 @@ def run_sweep(
             character = load_character(experiment.model)
         plan = expand(experiment, character)
     out = Path(out_dir)
+    rate = float(plan.experiment.get("tolerate_rate", DEFAULT_TOLERATE_RATE))
     fn_ref = episode_fn_ref(episode_fn)
     if workers < 1:
         raise SweepError(f"--workers must be >= 1, got {workers}")
@@ -203,7 +204,7 @@ def run_sweep(
                     if progress:
                         progress(n_done, total, rec)
                     if time.monotonic() - last_consolidate > consolidate_every_s:
-                        write_tables(out, plan.configs, plan.groups, rows)
+                        write_tables(out, plan.configs, plan.groups, rows, tolerate_rate=rate)
                         last_consolidate = time.monotonic()
         except KeyboardInterrupt:
             interrupted = True
@@ -212,7 +213,7 @@ def run_sweep(
             if stream is not None:
                 stream.close()  # stops the workers now, not when the traceback is freed
             t_end = time.perf_counter()
-            df, tol = write_tables(out, plan.configs, plan.groups, rows, finalize=True)
+            df, tol = write_tables(out, plan.configs, plan.groups, rows, finalize=True, tolerate_rate=rate)
             n_errored = sum(1 for i in ids if i in rows and is_error_reason(rows[i].get("fall_reason")))
             complete = all(i in rows for i in ids) and n_errored == 0
             run_info["end_time"] = utc_now()
@@ -248,7 +249,7 @@ def run_sweep(
         episodes=df,
         tolerance=tol,
         errors=errors,
-        warnings=warnings + _baseline_warnings(df),
+        warnings=warnings + _baseline_warnings(df) + non_monotone_warnings(tol),
     )
 
 
@@ -260,6 +261,22 @@ def _errored_warning(df, n_errored: int) -> str:
     return (f"{n_errored} episode(s) ended in an error ({why}): errors are not outcomes, so these episodes count "
             "in no tolerance row (their rows are incomplete, not failed) and the sweep is not complete; rerun the "
             "same command to run them again (tracebacks in errors.json)")
+
+
+def non_monotone_warnings(tol) -> list[str]:
+    """One line per tolerance row whose success rate rises at a lower level (`monotone` False):
+    the outcome is noisy there, and the tolerated level should be read with its intervals."""
+    if tol is None or len(tol) == 0 or "monotone" not in tol:
+        return []
+    out = []
+    for _, r in tol[~tol["monotone"].astype(bool)].iterrows():
+        rates = [(c[len("rate_"):], r[c]) for c in tol.columns
+                 if c.startswith("rate_") and not c.startswith(("rate_lo_", "rate_hi_"))]
+        shown = ", ".join(f"{level_percent(float(L))} {v:.0%}" for L, v in rates if v == v)
+        out.append(f"{Path(str(r['motion'])).name} / {r['target']} / {r['side']}: non-monotone outcome (a lower level "
+                   f"has a higher success rate than a higher one: {shown}); read its tolerated level with the "
+                   "rates' 95 % intervals in tolerance.csv, or run more seeds")
+    return out
 
 
 def _baseline_warnings(df) -> list[str]:

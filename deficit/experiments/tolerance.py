@@ -4,8 +4,10 @@ comparison all call it.
 An *experiment* is one (motion, target, side): a motion with one weakened muscle set, run at
 strength levels (high to low) with several seeds each.
 
-- A level *succeeds* when all its seeds succeeded (rule "all", the default and the sweep's;
-  "majority" and "any" are available): `level_verdict`.
+- A level *succeeds* (is tolerated) when its success rate over the seeds with an outcome is at
+  least `tolerate_rate` (the sweep's `--tolerate-rate`, default 0.8; 1.0 is "all seeds"); the
+  named rules "all", "majority" and "any" are also available: `level_verdict`, `rule_label`.
+  Each level's rate comes with a 95 % Wilson score interval (`wilson_interval`).
 - Going down from the strongest level, the *tolerated level* is the lowest level of the unbroken
   run of succeeding levels, the *first failing level* the one right below it (NaN when none):
   `tolerance_walk`. A level whose unfinished seeds could still change its outcome stops the walk.
@@ -14,6 +16,9 @@ strength levels (high to low) with several seeds each.
   outcome (the simulation blew up) and a failure.
 - An experiment failing at 100 % strength measures the controller, not the weakness:
   `baseline_failures` says so.
+
+- An experiment whose success rate rises at a lower level (a higher rate below a lower one) is
+  *non-monotone* (`is_monotone`): tolerance.csv says so (`monotone`), the sweep warns.
 
 Levels are named two ways: `level_key` in stored column names (tolerance.csv `frames_0.8`) and
 `level_percent` on screen ("80%").
@@ -48,15 +53,64 @@ def is_error_reason(reason: Any) -> bool:
 
 
 SUCCESS_RULES = ("majority", "all", "any")
+DEFAULT_TOLERATE_RATE = 0.8  # a level is tolerated when >= 80 % of its seeds succeed (issue 17)
+WILSON_Z = 1.959963984540054  # two-sided 95 %: the 0.975 quantile of the standard normal
+
+def check_tolerate_rate(rate: Any, where: str = "tolerate_rate") -> float:
+    """`rate` as a float in (0, 1], or ValueError naming `where`."""
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not (0.0 < float(rate) <= 1.0):
+        raise ValueError(f"{where}: {rate!r} is not a success rate in (0, 1] (e.g. 0.8; 1.0 = all seeds)")
+    return float(rate)
 
 
-def level_verdict(n_success: int, n_done: int, n_planned: int, rule: str = "all") -> bool | None:
-    """True/False once a level's outcome is decided under `rule` ("all" seeds succeed, the
-    default and the sweep's; "majority"; "any"), None while unfinished seeds could still change
-    it. n_done counts episodes with an outcome (errored episodes are not done)."""
+def rule_label(rule: "str | float" = DEFAULT_TOLERATE_RATE) -> str:
+    """How a rule is written in tables (tolerance.csv `rule`): 0.8 -> 'rate>=0.8', 'all' -> 'all'."""
+    if isinstance(rule, str):
+        if rule not in SUCCESS_RULES:
+            raise ValueError(f"unknown success rule {rule!r}; use one of {SUCCESS_RULES} or a rate in (0, 1]")
+        return rule
+    return f"rate>={check_tolerate_rate(rule):g}"
+
+
+def wilson_interval(k: int, n: int, z: float = WILSON_Z) -> tuple[float, float]:
+    """95 % Wilson score interval (lo, hi) of a success rate k/n; (NaN, NaN) when n == 0.
+
+    centre = (p + z²/2n) / (1 + z²/n), half width = z sqrt(p(1-p)/n + z²/4n²) / (1 + z²/n)."""
+    if n <= 0:
+        return math.nan, math.nan
+    p = k / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    lo = 0.0 if k <= 0 else max(0.0, centre - half)  # exact at the edges (no rounding below 1)
+    hi = 1.0 if k >= n else min(1.0, centre + half)
+    return lo, hi
+
+
+def is_monotone(rates: Iterable[tuple[float, float]]) -> bool:
+    """False when a lower level has a higher success rate than a higher level ((level, rate)
+    pairs; NaN rates, levels without outcomes, are skipped)."""
+    best_below = -math.inf
+    for _level, rate in sorted(((L, r) for L, r in rates if not math.isnan(r)), key=lambda t: t[0]):
+        if rate < best_below - 1e-12:
+            return False
+        best_below = max(best_below, rate)
+    return True
+
+
+def level_verdict(n_success: int, n_done: int, n_planned: int,
+                  rule: "str | float" = DEFAULT_TOLERATE_RATE) -> bool | None:
+    """True/False once a level's outcome is decided under `rule`, None while unfinished seeds
+    could still change it. `rule` is a tolerate rate in (0, 1] (the level is tolerated when at
+    least that fraction of its seeds succeed; the default 0.8, 1.0 = all seeds) or a named rule
+    ("all", "majority", "any"). n_done counts episodes with an outcome (errored episodes are not
+    done); the rate is judged over the planned seeds, so an undecided level stays undecided."""
     n_planned = max(n_planned, n_done)
     best, worst = n_success + (n_planned - n_done), n_success  # remaining seeds all pass / fail
-    if rule == "all":
+    if not isinstance(rule, str):
+        rate = check_tolerate_rate(rule)
+        ok = lambda k: k >= rate * n_planned - 1e-9  # noqa: E731
+    elif rule == "all":
         ok = lambda k: k == n_planned  # noqa: E731
     elif rule == "majority":
         ok = lambda k: 2 * k > n_planned  # noqa: E731
@@ -71,7 +125,8 @@ def level_verdict(n_success: int, n_done: int, n_planned: int, rule: str = "all"
     return None
 
 
-def tolerance_walk(per_level: Iterable[tuple[float, int, int, int]], rule: str = "all") -> tuple[float, float]:
+def tolerance_walk(per_level: Iterable[tuple[float, int, int, int]],
+                   rule: "str | float" = DEFAULT_TOLERATE_RATE) -> tuple[float, float]:
     """(tolerated level, first failing level) from (level, n_success, n_done, n_planned) per level.
 
     Going down from the strongest level: a decided success extends the tolerated run, a decided
@@ -89,15 +144,19 @@ def tolerance_walk(per_level: Iterable[tuple[float, int, int, int]], rule: str =
     return tolerated, failing
 
 
-def tolerance_table(df, configs: Sequence[EpisodeConfig]):
+def tolerance_table(df, configs: Sequence[EpisodeConfig], tolerate_rate: "str | float" = DEFAULT_TOLERATE_RATE):
     """One row per (motion, target, side) of the plan.
 
-    tolerated_level      lowest level L such that L and every higher planned level have all
-                         seeds successful; NaN if the highest level already fails
-    first_failing_level  going down from the highest level, the first level at which not all
-                         seeds succeed; NaN if none does
+    rule                 the rule applied (`rule_label`: 'rate>=0.8')
+    tolerated_level      lowest level L such that L and every higher planned level are tolerated
+                         (success rate >= tolerate_rate); NaN if the highest level already fails
+    first_failing_level  going down from the highest level, the first level not tolerated; NaN
+                         if none is
+    monotone             False when a lower level has a higher success rate than a higher one
     frames_<L>           mean survived frames over the finished seeds at level L
     success_<L>          number of seeds successful at level L
+    rate_<L>             success_<L> / seeds with an outcome at L (NaN when none)
+    rate_lo_<L>, rate_hi_<L>  its 95 % Wilson score interval
     complete             every planned episode of the row has an outcome; while not, a level
                          with unfinished seeds and no failure stops the walk (unknown yet)
     errors               planned episodes of the row that ended in error:* (no outcome: they
@@ -146,7 +205,10 @@ def tolerance_table(df, configs: Sequence[EpisodeConfig]):
                 complete = False
         # a failure, or unfinished seeds: the walk down stops there
         tolerated, failing = tolerance_walk([(L, n_succ, n_done, n_plan) for L, (n_done, n_succ, n_plan)
-                                             in per_level.items()])
+                                             in per_level.items()], tolerate_rate)
+        rec["rule"] = rule_label(tolerate_rate)
+        rec["monotone"] = is_monotone([(L, n_succ / n_done if n_done else math.nan)
+                                       for L, (n_done, n_succ, _n) in per_level.items()])
         rec["tolerated_level"] = tolerated
         rec["first_failing_level"] = failing
         rec["complete"] = complete
@@ -156,15 +218,20 @@ def tolerance_table(df, configs: Sequence[EpisodeConfig]):
             if L in per_level:
                 gl = g[np.isclose(g["level"], L)] if g is not None else None
                 rec[f"frames_{lab}"] = float(gl["survived_frames"].mean()) if gl is not None and len(gl) else math.nan
-                rec[f"success_{lab}"] = per_level[L][1]
+                n_done, n_succ, _n = per_level[L]
+                rec[f"success_{lab}"] = n_succ
+                rec[f"rate_{lab}"] = n_succ / n_done if n_done else math.nan
+                rec[f"rate_lo_{lab}"], rec[f"rate_hi_{lab}"] = wilson_interval(n_succ, n_done)
             else:
                 rec[f"frames_{lab}"] = math.nan
                 rec[f"success_{lab}"] = math.nan
+                rec[f"rate_{lab}"] = rec[f"rate_lo_{lab}"] = rec[f"rate_hi_{lab}"] = math.nan
         records.append(rec)
-    cols = ["motion", "target", "side", "muscles", "seeds", "clip_frames", "tolerated_level",
-            "first_failing_level", "complete", "errors"]
+    cols = ["motion", "target", "side", "muscles", "seeds", "clip_frames", "rule", "tolerated_level",
+            "first_failing_level", "monotone", "complete", "errors"]
     for L in all_levels:
-        cols += [f"frames_{level_key(L)}", f"success_{level_key(L)}"]
+        lab = level_key(L)
+        cols += [f"frames_{lab}", f"success_{lab}", f"rate_{lab}", f"rate_lo_{lab}", f"rate_hi_{lab}"]
     return pd.DataFrame(records, columns=cols)
 
 
