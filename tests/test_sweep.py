@@ -1065,3 +1065,66 @@ def test_real_sweep_determinism_across_workers_and_resume(tmp_path):
         ta = read_traces(tmp_path / "a" / "traces" / f"{eid}.parquet")
         td = read_traces(tmp_path / "dask" / "traces" / f"{eid}.parquet")
         assert np.array_equal(ta.activations, td.activations)
+
+
+# --- issue 17 §2: success rates, the tolerate-rate rule, non-monotone outcomes ----------------------
+
+# seeds that succeed per level (seed < count): 10 seeds; 60 % succeeds more often than 80 % (non-monotone)
+_RATE_PASSES = {1.0: 10, 0.8: 8, 0.6: 9, 0.4: 7, 0.2: 0}
+
+
+def rate_fake_episode(config: EpisodeConfig, *, traces: bool = True) -> EpisodeResult:
+    """Succeeds when seed < _RATE_PASSES[level] (for the gluteus_medius target; others always)."""
+    ok = config.target != "gluteus_medius" or config.seed < _RATE_PASSES[round(config.level, 6)]
+    frames = CLIP_FRAMES if ok else CLIP_FRAMES // 2
+    return EpisodeResult.for_config(
+        config, survived_frames=frames, clip_frames=CLIP_FRAMES, survived=ok, achieved=ok, success=ok,
+        fall_reason="" if ok else "pelvis_low", fall_time_s=math.nan if ok else frames / 30.0,
+        tracking_error_rad=0.1, ee_deviation_m=0.05, pelvis_deviation_m=0.02, effort=1.0, torque_shortfall=0.0,
+        sim_time_s=frames / 30.0)
+
+
+def test_sweep_tolerate_rate_rule_rates_and_non_monotone_warning(tmp_path):
+    from deficit.experiments.tolerance import wilson_interval
+
+    exp = make_exp(groups=["gluteus_medius", "trunk"], levels=[1.0, 0.8, 0.6, 0.4, 0.2], seeds=10)
+    assert exp.tolerate_rate == 0.8
+    s = run_sweep(exp, tmp_path / "r", episode_fn="test_sweep:rate_fake_episode", character=FakeCharacter(),
+                  traces=False)
+    tol = pd.read_csv(tmp_path / "r" / "tolerance.csv").set_index("target")
+    gm = tol.loc["gluteus_medius"]
+    # rate >= 0.8: 100 % (10/10), 80 % (8/10), 60 % (9/10) tolerated; 40 % (7/10) fails
+    assert gm.rule == "rate>=0.8" and gm.tolerated_level == 0.6 and gm.first_failing_level == 0.4
+    assert not gm.monotone and tol.loc["trunk", "monotone"]
+    assert gm["rate_0.8"] == 0.8 and gm["rate_0.2"] == 0.0
+    np.testing.assert_allclose([gm["rate_lo_0.6"], gm["rate_hi_0.6"]], wilson_interval(9, 10))
+    assert sum("non-monotone" in w and "gluteus_medius" in w for w in s.warnings) == 1
+    assert not any("non-monotone" in w and "trunk" in w for w in s.warnings)
+    # the same directory with the all-seeds rule: nothing runs again, the table is recomputed
+    s1 = run_sweep(make_exp(groups=["gluteus_medius", "trunk"], levels=[1.0, 0.8, 0.6, 0.4, 0.2], seeds=10,
+                            tolerate_rate=1.0),
+                   tmp_path / "r", episode_fn="test_sweep:rate_fake_episode", character=FakeCharacter(), traces=False)
+    assert s1.ran == 0
+    gm = pd.read_csv(tmp_path / "r" / "tolerance.csv").set_index("target").loc["gluteus_medius"]
+    assert gm.rule == "rate>=1" and gm.tolerated_level == 1.0 and gm.first_failing_level == 0.8
+
+
+def test_cli_tolerate_rate_flag(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+    import typer
+
+    from deficit.cli.sweep import sweep
+
+    monkeypatch.chdir(tmp_path)
+    app = typer.Typer()
+    app.command()(sweep)
+    base = ["--motion", "walk", "--group", "trunk", "--levels", "1,0.5", "--episode-fn", FAKE,
+            "--character", "test_sweep:FakeCharacter"]
+    r = CliRunner().invoke(app, [*base, "--tolerate-rate", "1.5"])
+    assert r.exit_code == 2 and "--tolerate-rate" in r.output, r.output
+    r = CliRunner().invoke(app, [*base, "--tolerate-rate", "0", "--out", "o"])
+    assert r.exit_code == 2 and "--tolerate-rate" in r.output, r.output
+    r = CliRunner().invoke(app, [*base, "--tolerate-rate", "0.5", "--out", "o"])
+    assert r.exit_code == 0, r.output
+    assert "rate >=0.5" in r.output
+    assert pd.read_csv(tmp_path / "o" / "tolerance.csv")["rule"].tolist() == ["rate>=0.5"]
