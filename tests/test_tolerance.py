@@ -126,3 +126,32 @@ def test_walk_with_rate():
     assert tolerance_walk(per, 0.8) == (0.8, 0.6)
     assert tolerance_walk(per, 1.0) == (1.0, 0.8)
     np.testing.assert_equal(tolerance_walk([(1.0, 3, 5, 5)], 0.8), (math.nan, 1.0))
+
+
+def test_report_table_and_success_curve_show_rates_intervals_and_the_flag(tmp_path):
+    """The report's recomputed table says the rule and flags a non-monotone row; level_summary
+    carries the Wilson interval and the survival figure draws it (builds as PNG and SVG)."""
+    from deficit.report import plots as P
+    from deficit.report import tables as T
+
+    rows = []
+    outcome = {1.0: [1] * 5, 0.8: [1, 1, 1, 0, 0], 0.6: [1] * 4 + [0], 0.4: [0] * 5}
+    for L, succ in outcome.items():
+        for seed, ok in enumerate(succ):
+            rows.append({"episode_id": f"{L}-{seed}", "motion": "walk", "target": "a", "side": "both", "level": L,
+                         "seed": seed, "success": bool(ok), "survived_frames": 60 if ok else 30, "clip_frames": 60,
+                         "fall_reason": "" if ok else "pelvis_low", "sim_time_s": 2.0, "effort": 1.0,
+                         "torque_shortfall": 0.0})
+    ep = pd.DataFrame(rows)
+    tol = T.compute_tolerance(ep)
+    r = tol.iloc[0]
+    assert r.rule == "rate>=0.8" and r.tolerated_level == 1.0 and r.first_failing_level == 0.8 and not r.monotone
+    assert r["rate_lo_0.8"] == pytest.approx(wilson_closed_form(3, 5)[0], abs=1e-6)
+    shown = T.tolerance_display(tol, [1.0, 0.8, 0.6, 0.4]).iloc[0]
+    assert shown["rule"] == "rate ≥ 0.8" and "non-monotone" in shown["note"]
+    summary = T.level_summary(ep)
+    at = summary[summary.level == 0.8].iloc[0]
+    np.testing.assert_allclose([at.success_lo, at.success_hi], wilson_closed_form(3, 5), atol=1e-6)
+    plot = P.survival_curves(summary, "walk", [1.0, 0.8, 0.6, 0.4], tmp_path)
+    assert plot.png.stat().st_size > 0 and plot.svg.stat().st_size > 0
+    assert "Wilson" in plot.caption

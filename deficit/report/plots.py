@@ -186,15 +186,21 @@ def survival_curves(summary: pd.DataFrame, motion: str, levels: list[float], out
             e = s[(s["target"] == target) & (s["side"] == side)].sort_values("level", ascending=False)
             ax2.plot(e["level"] * 100 + dx, e["success_frac"], marker=marker, ls="-", color=color,
                      ms=4.5, lw=1.5)
+            if "success_lo" in e and "success_hi" in e:  # 95 % Wilson interval of the rate
+                ax2.errorbar(e["level"] * 100 + dx, e["success_frac"],
+                             yerr=[(e["success_frac"] - e["success_lo"]).clip(lower=0),
+                                   (e["success_hi"] - e["success_frac"]).clip(lower=0)],
+                             fmt="none", ecolor=color, elinewidth=1.0, capsize=2.5, alpha=0.8)
         _strength_axis(ax2, levels)
         ax2.set_ylim(-0.03, 1.05)
         ax2.set_ylabel("fraction of seeds that succeeded")
-        ax2.set_title("success")
+        ax2.set_title("success (bars: 95 % Wilson interval)")
         fig.legend(*ax1.get_legend_handles_labels(), loc="outside lower center",
                    ncols=min(3, len(exps)), frameon=False)
     return save(fig, out_dir, f"{slug(motion)}__survival", f"{motion}: survival vs strength",
                 "Left: survived frames / clip frames (line: mean over seeds, band: range). "
-                "Right: fraction of seeds that survived and achieved the motion to the end.",
+                "Right: fraction of seeds that survived and achieved the motion to the end, with its 95 % "
+                "Wilson score interval over the seeds.",
                 "overview", motion)
 
 

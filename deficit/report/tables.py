@@ -6,8 +6,10 @@ pandas DataFrames; none of them plot or simulate.
 Definitions used throughout:
 
 - An *experiment* is one (motion, target, side): a motion with one weakened muscle set.
-- A level *succeeds* when all its seeds succeeded (rule "all", as the sweep's tolerance.csv;
-  "majority" and "any" are available). The *tolerated level* is the lowest level of the unbroken
+- A level *succeeds* when its success rate is at least the tolerate rate (default 0.8, as the
+  sweep's tolerance.csv; 1.0 = all seeds; the named rules "all", "majority" and "any" are
+  available); each rate comes with its 95 % Wilson interval, and a row whose rate rises at a
+  lower level is flagged non-monotone. The *tolerated level* is the lowest level of the unbroken
   run of succeeding levels from the strongest down; the *first failing level* is the level right
   below that run (NaN when every level tested succeeded). While a sweep runs, a level whose
   missing seeds could still change its outcome stops the walk; a row with any level missing
@@ -29,32 +31,33 @@ import numpy as np
 import pandas as pd
 
 from deficit.experiments.tolerance import (  # the one tolerance rule and level names
-    SUCCESS_RULES, baseline_failures, level_key, level_percent, level_verdict, outcome_episodes, tolerance_walk,
+    DEFAULT_TOLERATE_RATE, baseline_failures, is_monotone, level_key, level_percent, level_verdict, outcome_episodes,
+    rule_label, tolerance_walk, wilson_interval,
 )
 from .load import KEY, LEVEL_DECIMALS, Results, split_muscles
 
 
-def _level_verdict(n_success: int, n_done: int, n_planned: int, rule: str) -> bool | None:
+def _level_verdict(n_success: int, n_done: int, n_planned: int, rule: str | float) -> bool | None:
     """True/False once the level's outcome is decided under `rule`, None while unfinished seeds
     could still change it (deficit.experiments.tolerance.level_verdict)."""
     return level_verdict(n_success, n_done, n_planned, rule)
 
 
 def compute_tolerance(
-    episodes: pd.DataFrame, rule: str = "all", levels: list[float] | None = None,
+    episodes: pd.DataFrame, rule: str | float = DEFAULT_TOLERATE_RATE, levels: list[float] | None = None,
     expected_seeds: int | dict[str, int] | None = None,
 ) -> pd.DataFrame:
     """One row per (motion, target, side), in the tolerance.csv layout of the sweep.
 
-    Columns: motion, target, side, seeds, tolerated_level, first_failing_level, incomplete, then for
-    each level L (strongest first): frames_L (mean survived frames over seeds), success_L (seeds
-    that succeeded), n_L (episodes present). Levels default to all levels in `episodes`;
+    Columns: motion, target, side, seeds, rule, tolerated_level, first_failing_level, monotone,
+    incomplete, then for each level L (strongest first): frames_L (mean survived frames over
+    seeds), success_L (seeds that succeeded), rate_L, rate_lo_L, rate_hi_L (success rate and its
+    95 % Wilson interval), n_L (episodes present). `rule`: a tolerate rate in (0, 1] or a name. Levels default to all levels in `episodes`;
     expected_seeds (from the manifest; an int or motion -> int) tells a running sweep's missing
     seeds from a sweep with fewer seeds. While seeds are missing, a level whose outcome they could
     still change stops the walk down (as the sweep's own table does).
     """
-    if rule not in SUCCESS_RULES:
-        raise ValueError(f"unknown success rule {rule!r}; use one of {SUCCESS_RULES}")
+    label = rule_label(rule)  # ValueError for an unknown rule
     ep = episodes.copy()
     ep["level"] = ep["level"].astype(float).round(LEVEL_DECIMALS)
     if levels is None:
@@ -77,17 +80,21 @@ def compute_tolerance(
             n, k = len(at), int(at["success"].astype(bool).sum())
             row[f"frames_{level_key(level)}"] = float(at["survived_frames"].mean()) if n else math.nan
             row[f"success_{level_key(level)}"] = k if n else math.nan
+            row[f"rate_{level_key(level)}"] = k / n if n else math.nan
+            row[f"rate_lo_{level_key(level)}"], row[f"rate_hi_{level_key(level)}"] = wilson_interval(k, n)
             row[f"n_{level_key(level)}"] = n
             if n < row["seeds"]:
                 incomplete = True
             per_level.append((level, k, n, row["seeds"] if n else max(row["seeds"], 1)))
         # not run yet, or unfinished seeds could still change it: the walk stops there
         tolerated, failing = tolerance_walk(per_level, rule)
+        row["rule"] = label
         row["tolerated_level"] = tolerated
         row["first_failing_level"] = failing
+        row["monotone"] = is_monotone([(L, k / n if n else math.nan) for L, k, n, _p in per_level])
         row["incomplete"] = incomplete
         rows.append(row)
-    head = KEY + ["seeds", "tolerated_level", "first_failing_level", "incomplete"]
+    head = KEY + ["seeds", "rule", "tolerated_level", "first_failing_level", "monotone", "incomplete"]
     table = pd.DataFrame(rows)
     if table.empty:
         return pd.DataFrame(columns=head)
@@ -126,7 +133,7 @@ def _normalize_tolerance_csv(tol: pd.DataFrame) -> pd.DataFrame:
     return tol
 
 
-def tolerance_table(results: Results, rule: str = "all") -> tuple[pd.DataFrame, str]:
+def tolerance_table(results: Results, rule: str | float = DEFAULT_TOLERATE_RATE) -> tuple[pd.DataFrame, str]:
     """The tolerance table and where it came from ('tolerance.csv' or 'recomputed ...').
 
     tolerance.csv is used when it covers every experiment in the episodes and the sweep is not
@@ -144,8 +151,13 @@ def tolerance_table(results: Results, rule: str = "all") -> tuple[pd.DataFrame, 
             n_cols = [c for c in computed.columns if c.startswith("n_")]
             tol = tol.drop(columns=[c for c in n_cols if c in tol.columns])
             tol = tol.merge(computed[KEY + n_cols], on=KEY, how="left")
+            if "rule" not in tol.columns:  # a sweep from before issue 17: its rule was all seeds
+                tol["rule"] = "all"
+            if "monotone" not in tol.columns:
+                tol = tol.merge(computed[KEY + ["monotone"]], on=KEY, how="left")
             return tol.sort_values(KEY).reset_index(drop=True), "tolerance.csv"
-    words = {"all": "all", "majority": "a majority of", "any": "any of"}[rule]
+    words = ({"all": "all", "majority": "a majority of", "any": "any of"}[rule] if isinstance(rule, str)
+             else f"at least {float(rule):.0%} of")
     source = f"recomputed from {len(results.episodes)} episodes (a level succeeds when " \
              f"{words} its seeds succeed)"
     return computed, source
@@ -181,7 +193,17 @@ def tolerance_display(tol: pd.DataFrame, levels: list[float]) -> pd.DataFrame:
                 left_txt = f" +{left}" if left > 0 else ""  # seeds still to run
                 cells.append(f"{frames:.0f} ({k_txt}{n_txt}{left_txt})")
         out[level_percent(level)] = cells
-    out["note"] = tol["incomplete"].map(lambda v: "incomplete" if bool(v) else "")
+    if "rule" in tol.columns:  # which rule decided "tolerated"
+        out.insert(2, "rule", tol["rule"].fillna("all").astype(str).str.replace("rate>=", "rate ≥ ", regex=False))
+
+    def note(row) -> str:
+        words = ["incomplete"] if bool(row["incomplete"]) else []
+        mono = row.get("monotone", True)
+        if not (mono is None or pd.isna(mono)) and str(mono).strip().lower() in ("false", "0", "0.0"):
+            words.append("non-monotone: a lower level succeeds more often")
+        return "; ".join(words)
+
+    out["note"] = [note(r) for _, r in tol.iterrows()]
     return out
 
 
@@ -202,6 +224,7 @@ def level_summary(episodes: pd.DataFrame) -> pd.DataFrame:
         n=("episode_id", "size"),
         success_frac=("success_f", "mean"),
         n_success=("success_f", "sum"),
+        # 95 % Wilson interval of success_frac (added below)
         survival_mean=("survival_frac", "mean"),
         survival_min=("survival_frac", "min"),
         survival_max=("survival_frac", "max"),
@@ -213,7 +236,11 @@ def level_summary(episodes: pd.DataFrame) -> pd.DataFrame:
         shortfall_min=("torque_shortfall", "min"),
         shortfall_max=("torque_shortfall", "max"),
     )
-    return agg.reset_index().sort_values(KEY + ["level"], ascending=[True, True, True, False])
+    agg = agg.reset_index()
+    ci = [wilson_interval(int(k), int(n)) for k, n in zip(agg["n_success"], agg["n"])]
+    agg["success_lo"] = [c[0] for c in ci]
+    agg["success_hi"] = [c[1] for c in ci]
+    return agg.sort_values(KEY + ["level"], ascending=[True, True, True, False])
 
 
 def failure_table(episodes: pd.DataFrame) -> pd.DataFrame:
