@@ -6,7 +6,8 @@ issue 14 §2).
 Where deficit's walk comes from: the results directory's 100 % walk episode of the humanoid (the
 lowest seed), re-simulated from its stored config (plan.json, as `deficit export --format mot`
 does; episodes are deterministic) with deficit.osim.walk's recorder; without one, the built-in walk
-(`deficit validate walk`'s: 10 s, seed 0), and the page says so. Everything after the recording is
+(`deficit validate walk`'s: 10 s, seed 0), and the page says so; also when the results have no
+plan.json (synthetic results: their episodes cannot be re-simulated as stored). Everything after the recording is
 deficit.osim.walk's (cycles, moments, activations, metrics) and deficit.osim.gait's (the measured
 trial), so the numbers are `deficit validate walk --json`'s for the same episode.
 
@@ -148,10 +149,17 @@ def walk_comparison(results_dir=None, ref=None, cache=None, seed: int = 0, durat
     from deficit.osim.walk import DEFAULT_DURATION_S, run_walk
 
     if measured is None:
-        reference_dir(ref)
         require_opensim()
+        reference_dir(ref)
         measured = gait_report(ref, cache, reproduce=False)
     eid, warnings = healthy_walk_episode(results_dir)
+    why = "these results hold no 100 % walk episode of the humanoid"
+    if eid is not None:
+        from .render.stored import resolve_episode
+
+        if resolve_episode(results_dir, eid).source != "plan.json":
+            why = f"these results have no plan.json holding episode {eid}'s config (not re-simulated)"
+            eid = None
     if eid is not None:
         rec, res, dofs, mass, cfg, w = record_episode(results_dir, eid)
         warnings += w
@@ -163,8 +171,7 @@ def walk_comparison(results_dir=None, ref=None, cache=None, seed: int = 0, durat
         rec, res, dofs, mass = run_walk(seed, d)
         out = compare_recorded(rec, res, dofs, mass, measured, seed, d)
         out["source"] = {"kind": "built-in", "episode_id": None,
-                         "what": f"the built-in walk at 100 % ({d:g} s, seed {seed}): these results hold no "
-                                 "100 % walk episode of the humanoid"}
+                         "what": f"the built-in walk at 100 % ({d:g} s, seed {seed}): {why}"}
     out["measured"]["emg_on_fraction"] = EMG_ON_FRACTION
     out["warnings"] = warnings
     return out
