@@ -1128,3 +1128,94 @@ def test_cli_tolerate_rate_flag(tmp_path, monkeypatch):
     assert r.exit_code == 0, r.output
     assert "rate >=0.5" in r.output
     assert pd.read_csv(tmp_path / "o" / "tolerance.csv")["rule"].tolist() == ["rate>=0.5"]
+    r = CliRunner().invoke(app, [*base, "--refine", "1.5", "--out", "o2"])
+    assert r.exit_code == 2 and "--refine" in r.output, r.output
+    r = CliRunner().invoke(app, [*base, "--refine", "0.2", "--out", "o2"])  # trunk never fails: nothing to refine
+    assert r.exit_code == 0, r.output
+
+
+# --- issue 17 §2: --refine STEP ------------------------------------------------------------------
+
+_REFINE_THRESHOLD = {"gluteus_medius": 0.53, "plantar_flexors": 0.71, "trunk": 0.0}
+
+
+def threshold_fake_episode(config: EpisodeConfig, *, traces: bool = True) -> EpisodeResult:
+    """Succeeds exactly when level >= the target's threshold (every seed alike)."""
+    ok = config.level >= _REFINE_THRESHOLD[config.target]
+    frames = CLIP_FRAMES if ok else CLIP_FRAMES // 2
+    return EpisodeResult.for_config(
+        config, survived_frames=frames, clip_frames=CLIP_FRAMES, survived=ok, achieved=ok, success=ok,
+        fall_reason="" if ok else "pelvis_low", fall_time_s=math.nan if ok else frames / 30.0,
+        tracking_error_rad=0.1, ee_deviation_m=0.05, pelvis_deviation_m=0.02, effort=1.0, torque_shortfall=0.0,
+        sim_time_s=frames / 30.0)
+
+
+THRESHOLD_FAKE = "test_sweep:threshold_fake_episode"
+
+
+def _refine_exp(**kw):
+    return make_exp(groups=["gluteus_medius", "plantar_flexors", "trunk"], levels=[1.0, 0.8, 0.6, 0.4, 0.2],
+                    seeds=2, **kw)
+
+
+def _check_refined(out, step):
+    tol = pd.read_csv(out / "tolerance.csv").set_index("target")
+    for target in ("gluteus_medius", "plantar_flexors"):
+        hi, lo = tol.loc[target, "tolerated_level"], tol.loc[target, "first_failing_level"]
+        assert lo < _REFINE_THRESHOLD[target] <= hi and hi - lo <= step + 1e-9, (target, hi, lo)
+    assert tol.loc["trunk", "tolerated_level"] == 0.2 and math.isnan(tol.loc["trunk", "first_failing_level"])
+    return tol
+
+
+def test_refine_bisects_to_the_step_and_resumes(tmp_path):
+    step = 0.05
+    out = tmp_path / "r"
+    s = run_sweep(_refine_exp(refine=step), out, episode_fn=THRESHOLD_FAKE, character=FakeCharacter(), traces=False)
+    assert s.complete and s.total > 30 and s.ran == s.total  # 30 grid episodes + the bisection's
+    _check_refined(out, step)
+    plan = json.loads((out / "plan.json").read_text())
+    assert len(plan["configs"]) == s.total
+    # gm: 0.6 ok / 0.4 fails -> 0.5 fails -> 0.55 ok: 0.55 - 0.5 <= 0.05, done (2 levels x 2 seeds)
+    gm_levels = sorted({c["level"] for c in plan["configs"] if c["target"] == "gluteus_medius"})
+    assert gm_levels == [0.2, 0.4, 0.5, 0.55, 0.6, 0.8, 1.0]
+    ep = pd.read_parquet(out / "episodes.parquet")
+    assert len(ep) == s.total and ep.episode_id.is_unique
+    # the same command again: the same sweep (grid fingerprint), nothing to run
+    again = run_sweep(_refine_exp(refine=step), out, episode_fn=THRESHOLD_FAKE, character=FakeCharacter(),
+                      traces=False)
+    assert (again.ran, again.skipped, again.total) == (0, s.total, s.total) and not again.rejected
+    # without --refine: the refined episodes stay (planned, not rejected), nothing runs
+    plain = run_sweep(_refine_exp(), out, episode_fn=THRESHOLD_FAKE, character=FakeCharacter(), traces=False)
+    assert (plain.ran, plain.total) == (0, s.total) and not plain.rejected
+    _check_refined(out, step)
+
+
+def test_refine_after_a_grid_run_and_after_an_interrupt(tmp_path):
+    step = 0.05
+    out = tmp_path / "r"
+    grid = run_sweep(_refine_exp(), out, episode_fn=THRESHOLD_FAKE, character=FakeCharacter(), traces=False)
+    assert grid.total == 30
+    # refining a finished grid sweep in the same directory is not refused: only the new levels run;
+    # interrupted in the middle of the bisection, then resumed
+    seen = []
+
+    def stop_after_four(done, total, row):
+        if row is not None:
+            seen.append(row)
+            if len(seen) == 4:
+                raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(_refine_exp(refine=step), out, episode_fn=THRESHOLD_FAKE, character=FakeCharacter(),
+                  traces=False, progress=stop_after_four)
+    rest = run_sweep(_refine_exp(refine=step), out, episode_fn=THRESHOLD_FAKE, character=FakeCharacter(),
+                     traces=False)
+    assert rest.complete and not rest.rejected and rest.skipped >= 30 + 4 - 1
+    assert rest.ran + rest.skipped == rest.total
+    _check_refined(out, step)
+    # the same numbers as one uninterrupted refined sweep
+    ref = run_sweep(_refine_exp(refine=step), tmp_path / "one", episode_fn=THRESHOLD_FAKE, character=FakeCharacter(),
+                    traces=False)
+    assert ref.total == rest.total
+    pd.testing.assert_frame_equal(numbers(rest.episodes).sort_values("episode_id").reset_index(drop=True),
+                                  numbers(ref.episodes).sort_values("episode_id").reset_index(drop=True))

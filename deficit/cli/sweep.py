@@ -105,6 +105,7 @@ def sweep(
     scheduler: Annotated[Optional[str], typer.Option("--scheduler", help="Dask scheduler address tcp://HOST:PORT instead of local workers.")] = None,
     duration: Annotated[Optional[float], typer.Option("--duration", help="Simulated seconds per episode (default: clip + hold).")] = None,
     tolerate_rate: Annotated[Optional[float], typer.Option("--tolerate-rate", help="A level is tolerated when at least this fraction of its seeds succeed, in (0, 1] (default 0.8; 1 = all seeds). Analysis only: changing it on a finished sweep reruns nothing.")] = None,
+    refine: Annotated[Optional[float], typer.Option("--refine", help="After the grid, bisect between the last tolerated and the first failing level to this step (e.g. 0.05), per target; resumable (more planned episodes, same sweep).")] = None,
     episode_timeout: Annotated[Optional[float], typer.Option("--episode-timeout", help="Wall s after which a local episode is recorded as error:Timeout (retried on resume).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout (progress goes to stderr).")] = False,
     episode_fn: Annotated[Optional[str], typer.Option("--episode-fn", hidden=True)] = None,
@@ -151,7 +152,7 @@ def sweep(
         exp = load_experiment(config) if config is not None else None
         exp = apply_overrides(exp, motions=motion, groups=group, muscles=muscle, together=together, side=side,
                               levels=lv, seeds=seeds, policy=policy, model=model, duration_s=duration,
-                              tolerate_rate=tolerate_rate)
+                              tolerate_rate=tolerate_rate, refine=refine)
         character = _load_ref(character_ref)() if character_ref else load_character(exp.model)
         plan = expand(exp, character)
         if out is None:

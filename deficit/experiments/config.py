@@ -237,6 +237,9 @@ class Experiment(BaseModel):
     # analysis, not episodes (not in the fingerprint): a level is tolerated when at least this
     # fraction of its seeds succeed (deficit.experiments.tolerance; 1.0 = all seeds)
     tolerate_rate: float = Field(0.8, gt=0, le=1, allow_inf_nan=False)
+    # after the grid, bisect between the last tolerated and the first failing level down to this
+    # level step (null: no refinement); the refined levels are added episodes, not a new sweep
+    refine: float | None = Field(None, gt=0, lt=1, allow_inf_nan=False)
 
     @field_validator("motions", mode="before")
     @classmethod
@@ -295,7 +298,8 @@ class Experiment(BaseModel):
 # the `deficit sweep` flag that sets each experiment field (errors about flag values name the flag)
 FIELD_FLAGS = {"motions": "--motion", "groups": "--group", "muscles": "--muscle", "together": "--together",
                "side": "--side", "levels": "--levels", "seeds": "--seeds", "policy": "--policy",
-               "model": "--model", "duration_s": "--duration", "tolerate_rate": "--tolerate-rate"}
+               "model": "--model", "duration_s": "--duration", "tolerate_rate": "--tolerate-rate",
+               "refine": "--refine"}
 
 
 def _format_validation_error(err: ValidationError, source: str, flags: bool = False) -> str:
@@ -369,6 +373,7 @@ def apply_overrides(
     model: str | None = None,
     duration_s: float | None = None,
     tolerate_rate: float | None = None,
+    refine: float | None = None,
     base_dir: str | os.PathLike | None = None,
 ) -> Experiment:
     """The experiment with command-line flags applied (None/empty = not given).
@@ -414,6 +419,8 @@ def apply_overrides(
         data["model"] = model
     if tolerate_rate is not None:
         data["tolerate_rate"] = tolerate_rate
+    if refine is not None:
+        data["refine"] = refine
     for m in data["motions"]:
         for k in per_motion_clear:
             m[k] = None

@@ -30,8 +30,8 @@ from deficit.experiments.checks import verified_rows
 from deficit.experiments.config import Experiment
 from deficit.experiments.errors import SweepError
 from deficit.experiments.executors import DEFAULT_EPISODE_FN, episode_fn_ref, run_dask, run_local
-from deficit.experiments.fileio import atomic_write_json, remove_temp_files
-from deficit.experiments.layout import MANIFEST, PARTS_DIR, REJECTED_DIR, TRACES_DIR
+from deficit.experiments.fileio import atomic_write_json, read_json, remove_temp_files
+from deficit.experiments.layout import MANIFEST, PARTS_DIR, PLAN, REJECTED_DIR, TRACES_DIR
 from deficit.experiments.plan import SweepPlan, expand, load_character, preflight
 from deficit.experiments.provenance import files_hashes, git_commit, utc_now
 from deficit.experiments.store import (
@@ -43,7 +43,9 @@ from deficit.experiments.store import (
     store_result,
     write_tables,
 )
-from deficit.experiments.tolerance import DEFAULT_TOLERATE_RATE, baseline_failures, is_error_reason, level_percent
+from deficit.experiments.tolerance import (
+    DEFAULT_TOLERATE_RATE, baseline_failures, is_error_reason, level_percent, refine_configs,
+)
 from deficit.sim.records import REASON_DIVERGED, REASON_ERROR_PREFIX
 
 __all__ = ["DEFAULT_EPISODE_FN", "CONSOLIDATE_EVERY_S", "SweepSummary", "run_sweep"]
@@ -136,6 +138,7 @@ def run_sweep(
         plan = expand(experiment, character)
     out = Path(out_dir)
     rate = float(plan.experiment.get("tolerate_rate", DEFAULT_TOLERATE_RATE))
+    refine = plan.experiment.get("refine")
     fn_ref = episode_fn_ref(episode_fn)
     if workers < 1:
         raise SweepError(f"--workers must be >= 1, got {workers}")
@@ -155,6 +158,7 @@ def run_sweep(
     check_output_dir(out)
     check_dir(out, plan, files)  # before the lock file is created: a refused directory stays untouched
     with dir_lock(out):
+        plan = with_stored_refinements(out, plan)  # levels an earlier --refine run added stay planned
         manifest = prepare_dir(out, plan, character, run_info, files)
         for d in (out / PARTS_DIR, out / TRACES_DIR):
             d.mkdir(exist_ok=True)
@@ -181,16 +185,21 @@ def run_sweep(
         def mark_ready():
             t_ready[0] = time.perf_counter()
 
-        last_consolidate = time.monotonic()
-        stream = None
-        try:
-            if todo:
-                if scheduler is not None:
-                    stream = run_dask(todo, fn_ref, scheduler, traces=traces, groups_full=plan.groups_full,
-                                      on_ready=mark_ready)
-                else:
-                    stream = run_local(todo, fn_ref, workers, traces=traces, groups_full=plan.groups_full,
-                                       timeout_s=episode_timeout_s, on_ready=mark_ready)
+        last_consolidate = [time.monotonic()]
+        streams: list = []
+
+        def run_batch(batch) -> None:
+            nonlocal ran, n_done, failed, sim_time
+            if not batch:
+                return
+            if scheduler is not None:
+                stream = run_dask(batch, fn_ref, scheduler, traces=traces, groups_full=plan.groups_full,
+                                  on_ready=mark_ready)
+            else:
+                stream = run_local(batch, fn_ref, workers, traces=traces, groups_full=plan.groups_full,
+                                   timeout_s=episode_timeout_s, on_ready=mark_ready)
+            streams.append(stream)
+            try:
                 for cfg, result, err in stream:
                     rec = store_result(out, result, err, plan.groups)
                     rows[result.episode_id] = rec
@@ -203,15 +212,35 @@ def run_sweep(
                         errors.append((result.episode_id, f"{reason}: {err.strip().splitlines()[-1] if err else ''}"))
                     if progress:
                         progress(n_done, total, rec)
-                    if time.monotonic() - last_consolidate > consolidate_every_s:
+                    if time.monotonic() - last_consolidate[0] > consolidate_every_s:
                         write_tables(out, plan.configs, plan.groups, rows, tolerate_rate=rate)
-                        last_consolidate = time.monotonic()
+                        last_consolidate[0] = time.monotonic()
+            finally:
+                stream.close()  # stops the workers now, not when the traceback is freed
+                streams.remove(stream)
+
+        try:
+            run_batch(todo)
+            while refine:  # bisection rounds: each adds the midpoints' episodes to the plan, then runs them
+                _df, tol_now = write_tables(out, plan.configs, plan.groups, rows, tolerate_rate=rate)
+                extra = refine_configs(tol_now, plan.configs, refine)
+                if not extra:
+                    break
+                plan.configs.extend(extra)
+                write_plan(out, plan)
+                new_ids = [c.episode_id() for c in extra]
+                ids.extend(new_ids)
+                total = len(plan.configs)
+                batch = [c for c, i in zip(extra, new_ids) if i not in rows]
+                if progress:
+                    progress(n_done, total, None)
+                run_batch(batch)
         except KeyboardInterrupt:
             interrupted = True
             raise
         finally:
-            if stream is not None:
-                stream.close()  # stops the workers now, not when the traceback is freed
+            for stream in list(streams):
+                stream.close()
             t_end = time.perf_counter()
             df, tol = write_tables(out, plan.configs, plan.groups, rows, finalize=True, tolerate_rate=rate)
             n_errored = sum(1 for i in ids if i in rows and is_error_reason(rows[i].get("fall_reason")))
@@ -251,6 +280,36 @@ def run_sweep(
         errors=errors,
         warnings=warnings + _baseline_warnings(df) + non_monotone_warnings(tol),
     )
+
+
+def with_stored_refinements(out: Path, plan: SweepPlan) -> SweepPlan:
+    """A copy of `plan` with the episodes that an earlier `--refine` run of the same sweep (same
+    fingerprint: the grid's) added to out/plan.json: refinement grows plan.json, it is not another
+    sweep, and a rerun (with or without --refine) keeps those episodes rather than rejecting them."""
+    import dataclasses
+
+    from deficit.sim.records import EpisodeConfig
+
+    plan = dataclasses.replace(plan, configs=list(plan.configs))
+    stored = read_json(out / PLAN) if (out / PLAN).is_file() else None
+    if not isinstance(stored, dict) or stored.get("fingerprint") != plan.fingerprint:
+        return plan
+    have = set(plan.episode_ids())
+    for d in stored.get("configs", []):
+        try:
+            c = EpisodeConfig.from_dict(d)
+        except (TypeError, ValueError):
+            continue
+        if c.episode_id() not in have:
+            plan.configs.append(c)
+            have.add(c.episode_id())
+    return plan
+
+
+def write_plan(out: Path, plan: SweepPlan) -> None:
+    """plan.json as prepare_dir writes it, with the configs planned so far (refinement adds some)."""
+    atomic_write_json(out / PLAN, {"fingerprint": plan.fingerprint, "groups": plan.groups,
+                                   "configs": [c.to_dict() for c in plan.configs]})
 
 
 def _errored_warning(df, n_errored: int) -> str:

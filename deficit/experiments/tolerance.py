@@ -265,3 +265,34 @@ def baseline_failures(episodes) -> list[str]:
                        f"seeds ({why}{alive}): the motion fails without any deficit, so its tolerated level "
                        f"says nothing about the weakness; shorten the episode or fix the baseline first")
     return out
+
+
+def refine_configs(tol, configs: Sequence[EpisodeConfig], step: float) -> list[EpisodeConfig]:
+    """The next bisection round of `--refine STEP`: for every tolerance row (a `tolerance_table`)
+    whose tolerated and first failing levels are both decided and more than `step` apart, the
+    episodes at their midpoint (rounded to 1e-6), one per seed of the row's planned levels, copied
+    from the row's config at the tolerated level with only the level (and the weakened muscles'
+    strength) changed. Empty when every row is resolved to `step` (or undecided: errors or
+    unfinished seeds stop the walk, hence the bisection, until they have outcomes)."""
+    import dataclasses
+
+    if not (isinstance(step, (int, float)) and 0 < step < 1):
+        raise ValueError(f"--refine {step!r}: expected a level step in (0, 1), e.g. 0.05")
+    by_key: dict[tuple[str, str, str], dict[float, list[EpisodeConfig]]] = {}
+    for c in configs:
+        by_key.setdefault((c.motion, c.target, c.side), {}).setdefault(round(float(c.level), 6), []).append(c)
+    planned = {c.episode_id() for c in configs}
+    out: list[EpisodeConfig] = []
+    for _, r in tol.iterrows():
+        hi, lo = float(r["tolerated_level"]), float(r["first_failing_level"])
+        if math.isnan(hi) or math.isnan(lo) or hi - lo <= step + 1e-9:
+            continue
+        mid = round((hi + lo) / 2, 6)
+        levels = by_key.get((r["motion"], r["target"], r["side"]), {})
+        if mid in levels or round(hi, 6) not in levels:
+            continue
+        for c in sorted(levels[round(hi, 6)], key=lambda c: c.seed):
+            new = dataclasses.replace(c, level=mid, strength={m: mid for m in c.strength})
+            if new.episode_id() not in planned:
+                out.append(new)
+    return out
