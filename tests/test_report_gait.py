@@ -14,7 +14,8 @@ import pytest
 from typer.testing import CliRunner
 
 from deficit.cli import app
-from deficit.report.gait import TITLE, gait_section, healthy_walk_episode
+from deficit.osim.walk_section import gait_section, healthy_walk_episode
+from deficit.report.gait import TITLE
 from deficit.report.html import render_report
 from deficit.report.synthetic import write_synthetic_results
 
@@ -41,6 +42,16 @@ def test_without_the_reference_the_section_says_where_it_looked(tmp_path):
     assert sec.data is None and not sec.figures and sec.title == TITLE
     assert "no Rajagopal2016.osim" in sec.note or "needs OpenSim" in sec.note
     assert sec.html.count("<p") == 1 and "\n" not in sec.html
+
+
+def test_the_report_side_imports_no_osim():
+    # deficit.osim imports deficit.report (export reads stored episodes): the drawing must not import back
+    import ast
+    import deficit.report.gait as g
+
+    mods = [n.module or "" for n in ast.walk(ast.parse(open(g.__file__).read())) if isinstance(n, ast.ImportFrom)]
+    mods += [a.name for n in ast.walk(ast.parse(open(g.__file__).read())) if isinstance(n, ast.Import) for a in n.names]
+    assert not [m for m in mods if "osim" in m], mods
 
 
 def test_synthetic_results_are_not_re_simulated(tmp_path):

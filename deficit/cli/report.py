@@ -70,7 +70,7 @@ def report(
     dest = report_path(results_dir, output)
     extra, section = None, None
     if gait:
-        from ..report.gait import gait_section
+        from ..osim.walk_section import gait_section
 
         if not results_dir.is_dir():
             fail(f"{results_dir}: no such results directory")

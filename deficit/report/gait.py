@@ -1,7 +1,9 @@
 """The report's "Healthy walk vs a measured walk (OpenSim)" section (`deficit report RESULTS_DIR --gait`,
-issue 14 §2).
+issue 14 §2): its figures and html, drawn from deficit.osim.walk_section's comparison dict (this
+module imports no deficit.osim: osim sits above report, deficit.osim.export reads stored episodes).
 
-    gait_section(results_dir, out_html=None, ref=None, cache=None) -> GaitSection
+    deficit.osim.walk_section.gait_section(results_dir, out_html=None, ref=None, cache=None) -> GaitSection
+    make_section(data, files_dir) / unavailable_section(note)           (the drawing, here)
 
 Where deficit's walk comes from: the results directory's 100 % walk episode of the humanoid (the
 lowest seed), re-simulated from its stored config (plan.json, as `deficit export --format mot`
@@ -52,129 +54,6 @@ class GaitSection:
 
     def as_extra(self) -> tuple:
         return (self.title, self.html, self.figures)
-
-
-# ----------------------------------------------------------------------------------------------
-# the deficit walk: a stored 100 % episode, else the built-in one
-
-
-def healthy_walk_episode(results_dir) -> tuple[str | None, list[str]]:
-    """The id of the results directory's 100 % walk episode of the humanoid with the lowest seed
-    (None if there is none) and any warnings of reading the results."""
-    from .load import load_results
-
-    if results_dir is None:
-        return None, []
-    try:
-        results = load_results(results_dir)
-    except (FileNotFoundError, OSError, ValueError):
-        return None, []
-    ep = results.episodes
-    if not len(ep) or "episode_id" not in ep.columns:
-        return None, []
-    sel = ep[(ep["motion"].astype(str) == "walk") & (np.isclose(ep["level"].astype(float), 1.0))]
-    if "model" in sel.columns:
-        sel = sel[sel["model"].fillna("humanoid").astype(str) == "humanoid"]
-    if not len(sel):
-        return None, []
-    sel = sel.sort_values(["seed", "episode_id"])
-    return str(sel.iloc[0]["episode_id"]), []
-
-
-def record_episode(results_dir, episode_id: str):
-    """Re-simulate a stored episode with deficit.osim.walk's recorder: (recorder, result, dofs, mass,
-    config, warnings). The config comes from plan.json (deficit.report.render.stored.resolve_episode)."""
-    from deficit.model import load_character
-    from deficit.osim.walk import WalkRecorder
-    from deficit.sim.episode import run_episode
-
-    from .render.stored import resolve_episode
-
-    stored = resolve_episode(results_dir, episode_id)
-    cfg = stored.config
-    ch = load_character(cfg.model)
-    rec = WalkRecorder([m.name for m in ch.muscles.muscles])
-    res = run_episode(cfg, traces=False, frame_callback=rec)
-    warnings = list(stored.warnings)
-    if stored.row is not None:
-        try:
-            want = int(stored.row["survived_frames"])
-            if want != res.survived_frames:
-                warnings.append(f"episode {cfg.episode_id()}: the re-simulation survived {res.survived_frames} frames, "
-                                f"the stored row says {want}; the code or model changed since the sweep")
-        except (KeyError, TypeError, ValueError):
-            pass
-    return rec, res, list(ch.spec.dof_names), float(ch.spec.mass_kg), cfg, warnings
-
-
-def compare_recorded(rec, res, dofs: list[str], mass: float, measured: dict, seed: int, duration_s: float) -> dict:
-    """deficit.osim.walk.walk_report's comparison of a recorded walk (its functions, its layout),
-    plus per-cycle curves for the figures' bands."""
-    from deficit.osim.gait import CYCLE_POINTS, _r
-    from deficit.osim.walk import COMPARED_JOINTS, compare_emg, compare_moments, deficit_walk_cycle, walk_cycles
-
-    cycles = walk_cycles(np.array(rec.step_t), np.array(rec.fr))
-    out = {
-        "deficit": {"motion": "walk", "level": 1.0, "seed": int(seed), "duration_s": float(duration_s),
-                    "simulated_s": float(res.sim_time_s), "survived": bool(res.survived),
-                    "fall_reason": res.fall_reason, "mass_kg": mass, "cycles": [c.as_dict() for c in cycles]},
-        "measured": {"mass_kg": measured["mass_kg"], "cycles": measured["cycles"]},
-        "cycle_pct": list(range(CYCLE_POINTS)),
-    }
-    if not cycles:
-        out["error"] = (f"no complete right gait cycle in {res.sim_time_s:.2f} s simulated"
-                        + (f" (fell: {res.fall_reason})" if res.fall_reason else ""))
-        return out
-    ours = deficit_walk_cycle(rec, dofs, mass, cycles)
-    per_cycle = [deficit_walk_cycle(rec, dofs, mass, [c]) for c in cycles]
-    out["joints"] = _r(compare_moments(ours["moments_nm_per_kg"], measured["moments_nm_per_kg"]), 4)
-    out["muscles"] = _r(compare_emg(ours["activation"], measured["emg"]), 4)
-    out["deficit"]["moments_nm_per_kg"] = _r(ours["moments_nm_per_kg"], 4)
-    out["deficit"]["activation"] = _r(ours["activation"], 4)
-    out["deficit"]["per_cycle"] = {
-        "moments_nm_per_kg": {j: [_r(p["moments_nm_per_kg"][j], 4) for p in per_cycle] for j in COMPARED_JOINTS},
-        "activation": {ch: [_r(p["activation"][ch], 4) for p in per_cycle] for ch in ours["activation"]},
-    }
-    out["measured"]["moments_nm_per_kg"] = {j: measured["moments_nm_per_kg"][j] for j in COMPARED_JOINTS}
-    out["measured"]["emg_envelope"] = {ch: measured["emg"][ch]["envelope"] for ch in out["muscles"]}
-    return out
-
-
-def walk_comparison(results_dir=None, ref=None, cache=None, seed: int = 0, duration_s: float | None = None,
-                    measured: dict | None = None) -> dict:
-    """The comparison dict (as `deficit validate walk --json`, plus "source" and per-cycle curves).
-    Raises OpenSimMissing / ReferenceMissing (deficit.osim) when the measured side is unavailable."""
-    from deficit.osim import reference_dir, require_opensim
-    from deficit.osim.gait import EMG_ON_FRACTION, gait_report
-    from deficit.osim.walk import DEFAULT_DURATION_S, run_walk
-
-    if measured is None:
-        require_opensim()
-        reference_dir(ref)
-        measured = gait_report(ref, cache, reproduce=False)
-    eid, warnings = healthy_walk_episode(results_dir)
-    why = "these results hold no 100 % walk episode of the humanoid"
-    if eid is not None:
-        from .render.stored import resolve_episode
-
-        if resolve_episode(results_dir, eid).source != "plan.json":
-            why = f"these results have no plan.json holding episode {eid}'s config (not re-simulated)"
-            eid = None
-    if eid is not None:
-        rec, res, dofs, mass, cfg, w = record_episode(results_dir, eid)
-        warnings += w
-        out = compare_recorded(rec, res, dofs, mass, measured, cfg.seed, cfg.duration_s or res.sim_time_s)
-        out["source"] = {"kind": "episode", "episode_id": eid,
-                         "what": f"the results' 100 % walk episode {eid} (seed {cfg.seed}), re-simulated from plan.json"}
-    else:
-        d = float(duration_s if duration_s is not None else DEFAULT_DURATION_S)
-        rec, res, dofs, mass = run_walk(seed, d)
-        out = compare_recorded(rec, res, dofs, mass, measured, seed, d)
-        out["source"] = {"kind": "built-in", "episode_id": None,
-                         "what": f"the built-in walk at 100 % ({d:g} s, seed {seed}): {why}"}
-    out["measured"]["emg_on_fraction"] = EMG_ON_FRACTION
-    out["warnings"] = warnings
-    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -277,8 +156,7 @@ def _figure_html(plot, rel_dir: str) -> str:
 
 
 def section_html(data: dict, figures: list, rel_dir: str) -> str:
-    from deficit.osim.walk import WITHIN_NM_PER_KG
-
+    within = data["within_nm_per_kg"]
     d = data["deficit"]
     parts = [f'<p class="note">deficit\'s walk: {_html.escape(data["source"]["what"])}; '
              f'{d["simulated_s"]:.2f} s simulated' + (f', fell ({_html.escape(str(d["fall_reason"]))})' if d["fall_reason"] else "")
@@ -299,7 +177,7 @@ def section_html(data: dict, figures: list, rel_dir: str) -> str:
         if p.name == "gait_moments":
             parts.append(_figure_html(p, rel_dir))
     parts.append(_table(
-        ["joint (right), N·m/kg", "RMS diff", f"within ±{WITHIN_NM_PER_KG:g}", "corr", "deficit min / max",
+        ["joint (right), N·m/kg", "RMS diff", f"within ±{within:g}", "corr", "deficit min / max",
          "measured min / max"],
         [[JOINT_LABELS[j], _f(v["rms_diff_nm_per_kg"], ".2f"), _f(v["within_pct"], ".0f") + " %",
           _f(v["correlation"], "+.2f"), f'{v["ours_min"]:+.2f} / {v["ours_max"]:+.2f}',
@@ -323,21 +201,17 @@ def files_dir_for(results_dir, out_html=None) -> Path:
     return out.parent / f"{out.stem}_files"
 
 
-def gait_section(results_dir=None, out_html=None, ref=None, cache=None, seed: int = 0,
-                 duration_s: float | None = None, measured: dict | None = None) -> GaitSection:
-    """The section for build_report(..., extra_sections=[gait_section(...).as_extra()]). Without
-    OpenSim or the shared reference: one line saying so (no figures)."""
-    from deficit.osim import OpenSimMissing, ReferenceMissing
+def unavailable_section(note: str) -> GaitSection:
+    """The section when the comparison cannot be made (no OpenSim, no reference): one line."""
+    return GaitSection(TITLE, f'<p class="note">{_html.escape(note)}</p>', [], None, note)
 
-    try:
-        data = walk_comparison(results_dir, ref, cache, seed=seed, duration_s=duration_s, measured=measured)
-    except (OpenSimMissing, ReferenceMissing) as e:
-        note = f"Not shown: {e}"
-        return GaitSection(TITLE, f'<p class="note">{_html.escape(note)}</p>', [], None, note)
-    files_dir = files_dir_for(results_dir if results_dir is not None else ".", out_html)
+
+def make_section(data: dict, files_dir: Path) -> GaitSection:
+    """The section of a comparison dict (deficit.osim.walk_section.walk_comparison): figures into
+    files_dir (the report's <stem>_files/), html embedding them."""
+    files_dir = Path(files_dir)
     figures = [] if "error" in data else [moment_figure(data, files_dir), emg_figure(data, files_dir)]
     return GaitSection(TITLE, section_html(data, figures, files_dir.name), figures, data, data["source"]["what"])
 
 
-__all__ = ["GaitSection", "TITLE", "compare_recorded", "gait_section", "healthy_walk_episode", "record_episode",
-           "walk_comparison"]
+__all__ = ["GaitSection", "TITLE", "files_dir_for", "make_section", "unavailable_section"]

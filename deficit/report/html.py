@@ -245,6 +245,6 @@ def build_report(results_dir: str | Path, out_html: str | Path | None = None,
     results_dir: a sweep's output (complete or in progress). out_html: default
     RESULTS_DIR/report.html; figures and CSV tables go to <stem>_files/ beside it.
     extra_sections: (title, html) pairs shown first, html inserted unescaped; or (title, html,
-    figures), e.g. deficit.report.gait.gait_section(results_dir, out_html).as_extra().
+    figures), e.g. deficit.osim.walk_section.gait_section(results_dir, out_html).as_extra().
     """
     return render_report(results_dir, out_html, extra_sections).html
