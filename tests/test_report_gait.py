@@ -105,7 +105,7 @@ def test_report_gait_of_a_stored_walk_matches_validate_walk(walk_results, measur
         for k in ("png", "svg"):
             assert (walk_results / "report_files" / f"{name}.{k}").stat().st_size > 1000
     page = (walk_results / "report.html").read_text()
-    assert TITLE in page and 'id="gait_moments"' in page and 'id="gait_emg"' in page
+    assert TITLE in page and 'id="fig-gait_moments"' in page and 'id="fig-gait_emg"' in page
     assert page.count("data:image/png;base64,") >= 4  # the report's own figures and the section's two
     assert "re-simulated from plan.json" in page and "RMS diff" in page and "on/off agreement" in page
     # the same episode through `deficit validate walk` (seed 0, 4.5 s): the same numbers

@@ -148,11 +148,10 @@ def _figure_html(plot, rel_dir: str) -> str:
     from .html import _embed
 
     e = _embed(plot, rel_dir)
-    return (f'<figure id="{_html.escape(e["id"])}"><img src="{e["src"]}" width="{e["width"]}" height="{e["height"]}" '
-            f'alt="{_html.escape(e["title"])}" style="max-width:100%;height:auto">'
-            f'<figcaption><b>{_html.escape(e["title"])}.</b> {_html.escape(e["caption"])} '
-            f'<a href="{_html.escape(e["png_href"])}">PNG</a> · <a href="{_html.escape(e["svg_href"])}">SVG</a>'
-            f'</figcaption></figure>')
+    esc = _html.escape  # the report template's figure markup
+    return (f'<figure id="fig-{esc(e["id"])}">\n  <img src="{e["src"]}" width="{e["width"]}" height="{e["height"]}" '
+            f'alt="{esc(e["title"])}">\n  <figcaption><strong>{esc(e["title"])}.</strong> {esc(e["caption"])}\n'
+            f'    (<a href="{esc(e["png_href"])}">PNG</a>, <a href="{esc(e["svg_href"])}">SVG</a>)</figcaption>\n</figure>')
 
 
 def section_html(data: dict, figures: list, rel_dir: str) -> str:
