@@ -29,6 +29,7 @@ from markupsafe import Markup
 from .. import __version__
 from . import plots as P
 from . import tables as T
+from ..experiments.tolerance import DEFAULT_TOLERATE_RATE
 from .load import KEY, load_results
 
 TOP_RANKED = 8  # rows of the compensation ranking shown per experiment (all go to the CSV)
@@ -113,9 +114,13 @@ def _template() -> jinja2.Template:
 
 def render_report(results_dir: str | Path, out_html: str | Path | None = None,
                   extra_sections: list[tuple[str, str]] | None = None,
-                  rule: str = "all") -> ReportOutput:
-    """Build the report; see the module docstring. Never simulates."""
+                  rule: str | float | None = None) -> ReportOutput:
+    """Build the report; see the module docstring. Never simulates. `rule`: the tolerance rule when
+    the table must be recomputed from the episodes; None = the sweep's own (its manifest's
+    tolerate_rate, else the default rate), so a recomputed table agrees with tolerance.csv."""
     results = load_results(results_dir)
+    if rule is None:
+        rule = float((results.manifest.get("config") or {}).get("tolerate_rate", DEFAULT_TOLERATE_RATE))
     out = Path(out_html) if out_html is not None else results.root / "report.html"
     out.parent.mkdir(parents=True, exist_ok=True)
     files_dir = out.parent / f"{out.stem}_files"
