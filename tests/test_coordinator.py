@@ -88,6 +88,7 @@ class _NoActivation:
         return CoordinatorOutput(activation=np.zeros(G.shape[1]), torque=G @ passive)
 
 
+@pytest.mark.slow  # 16 s of training; the shipped network is loaded and run in test_policy, MASS training in test_mass
 def test_network_learns_to_coordinate(character, layer):
     """A few epochs on self-generated states already beat 'no activation' by a wide margin."""
     rng = np.random.default_rng(1)
