@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from deficit.skeleton.dynamics import Kinematics, quat_to_rotvec
+from deficit.skeleton.dynamics import Kinematics
+from deficit.skeleton.kinematics import quat_to_rotvec
 from deficit.skeleton.humanoid import humanoid_spec
 from deficit.motion.authored import SOLE_POINT, balance_clip, jumping_jack_clip
 

@@ -123,7 +123,7 @@ def test_tilted_supporting_foot_still_counts_as_stance(world, balance):
     """A supporting foot rocked onto its heel (sole centre > contact height, heel corner on the
     ground) stays in stance: treating it as airborne switched the balance off on the ground
     (through the muscles this made jumping-jack seeds 3 and 7 fall late in the clip)."""
-    from deficit.skeleton.dynamics import quat_mul, rotvec_to_quat
+    from deficit.skeleton.kinematics import quat_mul, rotvec_to_quat
 
     p, body, spec, io = world
     names = [j.name for j in spec.actuated_joints]

@@ -29,10 +29,11 @@ from functools import lru_cache
 import numpy as np
 from scipy.optimize import least_squares
 
-from deficit.skeleton.dynamics import GRAVITY, Kinematics, quat_to_rotvec, rotvec_to_quat
+from deficit.skeleton.dynamics import GRAVITY, Kinematics
+from deficit.skeleton.kinematics import rotvec_to_quat
 from deficit.skeleton.humanoid import SOLE_POINT_M as SOLE_POINT  # middle of the sole, foot frame
 from deficit.skeleton.humanoid import humanoid_spec
-from deficit.motion.trajectory import ReferenceTrajectory, quat_slerp
+from deficit.motion.trajectory import ReferenceTrajectory
 
 FPS = 60.0
 HIP_Z = 0.084887

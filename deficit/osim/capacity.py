@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 import xml.etree.ElementTree as ET
 from pathlib import Path

@@ -170,7 +170,6 @@ def export_mot(results_dir, episode_id: str, out=None) -> Exported:
     """Re-simulate the stored episode and write its kinematics as OpenSim coordinates."""
     from deficit.report.render.gif import RenderError
     from deficit.report.render.stored import resolve_episode
-    from deficit.sim.episode import run_episode
 
     root = Path(results_dir)
     if not root.is_dir():
@@ -183,17 +182,8 @@ def export_mot(results_dir, episode_id: str, out=None) -> Exported:
     if cfg.model != "humanoid":
         raise ExportError(f"episode {cfg.episode_id()}: model {cfg.model!r} has no OpenSim-style coordinates "
                           "(the .mot export maps the humanoid's joints); --format sto writes its activations")
-    warnings = list(stored.warnings)
     rec = PoseRecorder()
-    res = run_episode(cfg, traces=False, frame_callback=rec)
-    if stored.row is not None:
-        try:
-            want = int(stored.row["survived_frames"])
-            if want != res.survived_frames:
-                warnings.append(f"episode {cfg.episode_id()}: the re-simulation survived {res.survived_frames} frames, "
-                                f"the stored row says {want}; the code or model changed since the sweep")
-        except (KeyError, TypeError, ValueError):
-            pass
+    res, warnings = stored.resimulate(rec)
     if not rec.t:
         raise ExportError(f"episode {cfg.episode_id()} ended before its first recorded frame: no kinematics")
     eid = cfg.episode_id()

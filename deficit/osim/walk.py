@@ -248,7 +248,6 @@ def walk_report(ref=None, cache=None, seed: int = 0, duration_s: float = DEFAULT
     t1 = time.perf_counter()
     rec, res, dofs, mass = run_walk(seed, duration_s)
     t2 = time.perf_counter()
-    t = np.array(rec.t)
     cycles = walk_cycles(np.array(rec.step_t), np.array(rec.fr))
     out = {
         "deficit": {"motion": "walk", "level": 1.0, "seed": int(seed), "duration_s": float(duration_s),

@@ -49,24 +49,13 @@ def record_episode(results_dir, episode_id: str):
     config, warnings). The config comes from plan.json (deficit.report.render.stored.resolve_episode)."""
     from deficit.model import load_character
     from .walk import WalkRecorder
-    from deficit.sim.episode import run_episode
-
     from deficit.report.render.stored import resolve_episode
 
     stored = resolve_episode(results_dir, episode_id)
     cfg = stored.config
     ch = load_character(cfg.model)
     rec = WalkRecorder([m.name for m in ch.muscles.muscles])
-    res = run_episode(cfg, traces=False, frame_callback=rec)
-    warnings = list(stored.warnings)
-    if stored.row is not None:
-        try:
-            want = int(stored.row["survived_frames"])
-            if want != res.survived_frames:
-                warnings.append(f"episode {cfg.episode_id()}: the re-simulation survived {res.survived_frames} frames, "
-                                f"the stored row says {want}; the code or model changed since the sweep")
-        except (KeyError, TypeError, ValueError):
-            pass
+    res, warnings = stored.resimulate(rec)
     return rec, res, list(ch.spec.dof_names), float(ch.spec.mass_kg), cfg, warnings
 
 

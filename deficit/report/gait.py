@@ -82,17 +82,22 @@ def moment_figure(data: dict, out_dir: Path):
         m = data["joints"][j]
         ax.set_title(f"{SHORT_LABELS[j]}: RMS diff {m['rms_diff_nm_per_kg']:.2f}, r {m['correlation']:+.2f}", loc="left")
         ax.set_ylabel("N·m/kg")
-    for ax in axes[len(PLOTTED_JOINTS):]:
-        ax.set_visible(False)
-    for ax in axes[-2:]:
-        ax.set_xlabel("right gait cycle (%)")
-    h, lab = axes[0].get_legend_handles_labels()
-    fig.legend(h, lab, loc="upper center", ncol=2, frameon=False)
+    _finish_grid(fig, axes, len(PLOTTED_JOINTS))
     return P.save(fig, out_dir, "gait_moments", "Joint moments over the gait cycle",
                   "Right-leg moments per kg in Rajagopal's coordinates (flexion, adduction, knee flexion, "
                   "dorsiflexion positive): deficit's muscles' applied torques / body mass, mean over its "
                   "cycles with the range as a band, beside the measured trial's inverse dynamics.",
                   "gait", "walk")
+
+
+def _finish_grid(fig, axes, used: int) -> None:
+    """Hide the grid's unused panels, label the bottom row's x axes, one legend for the figure."""
+    for ax in axes[used:]:
+        ax.set_visible(False)
+    for ax in axes[-2:]:
+        ax.set_xlabel("right gait cycle (%)")
+    h, lab = axes[0].get_legend_handles_labels()
+    fig.legend(h, lab, loc="upper center", ncol=2, frameon=False)
 
 
 def emg_figure(data: dict, out_dir: Path):
@@ -115,12 +120,7 @@ def emg_figure(data: dict, out_dir: Path):
         ax.set_title(f"{ch} (peak activation {m['peak_activation']:.2f}): on/off {m['on_off_agreement_pct']:.0f} %, "
                      f"r {m['correlation']:+.2f}", loc="left")
         ax.set_ylim(0, 1.6)
-    for ax in axes[len(chans):]:
-        ax.set_visible(False)
-    for ax in axes[-2:]:
-        ax.set_xlabel("right gait cycle (%)")
-    h, lab = axes[0].get_legend_handles_labels()
-    fig.legend(h, lab, loc="upper center", ncol=2, frameon=False)
+    _finish_grid(fig, axes, len(chans))
     return P.save(fig, out_dir, "gait_emg", "Activations vs EMG over the gait cycle",
                   "Per EMG channel, the mean activation of the corresponding right-side muscles of deficit, "
                   "normalized to its peak over the mean cycle, beside the trial's EMG envelope (band-pass, "

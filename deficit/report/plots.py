@@ -389,7 +389,7 @@ def activation_traces(results: Results, motion: str, target: str, side: str,
         for ax in axes[len(muscles):]:
             ax.set_visible(False)
         for ax in axes[max(0, len(muscles) - ncols):len(muscles)]:
-            ax.set_xlabel("gait cycle (%)" if "walk" in motion else "cycle (%)")
+            ax.set_xlabel("cycle of the clip (%)")  # by content (phase wraps), never by the clip's name
             ax.xaxis.set_tick_params(labelbottom=True)
         handles, labels = axes[0].get_legend_handles_labels()
         fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 1.0),

@@ -96,7 +96,6 @@ def literature_html(table: list[dict], out: Path) -> str:
     sens = [tol(f"walk_each:{g}") for g in VDK_SENSITIVE]
     rob = [tol(f"walk_each:{g}") for g in VDK_ROBUST]
     consistent = bool(sens and rob and min(sens) >= max(rob))
-    kend = by.get("balance_hip_abductors")
     kend_rows = load_rows(out / "balance_hip_abductors")
     k_text = "not run"
     if kend_rows:

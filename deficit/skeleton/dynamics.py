@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit
 
 from deficit.skeleton.humanoid import HumanoidSpec, humanoid_spec
-from deficit.skeleton.kinematics import quat_conj, quat_mul, quat_to_rotvec, rotvec_to_quat  # noqa: F401 (re-exported)
+from deficit.skeleton.kinematics import quat_mul
 
 GRAVITY = 9.81
 

@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from deficit.skeleton.dynamics import GRAVITY, cross3, quat_conj, quat_mul, quat_to_mat, quat_to_rotvec
+from deficit.skeleton.dynamics import GRAVITY, cross3, quat_to_mat
+from deficit.skeleton.kinematics import quat_conj, quat_mul, quat_to_rotvec
 
 
 def _mat_to_quat(R: np.ndarray) -> np.ndarray:

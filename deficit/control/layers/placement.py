@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from deficit.control.layers.balance import _heading, _mat_to_quat, _rot_y
-from deficit.skeleton.dynamics import GRAVITY, quat_to_mat, rotvec_to_quat
+from deficit.skeleton.dynamics import GRAVITY, quat_to_mat
+from deficit.skeleton.kinematics import rotvec_to_quat
 
 
 class PlacementMixin:

@@ -11,7 +11,8 @@ import numpy as np
 
 from deficit.model.rig import Rig
 from deficit.motion.trajectory import ReferenceTrajectory
-from deficit.skeleton.dynamics import Kinematics, quat_conj, quat_mul, quat_to_rotvec
+from deficit.skeleton.dynamics import Kinematics
+from deficit.skeleton.kinematics import quat_conj, quat_mul, quat_to_rotvec
 
 SIM_HZ = 240.0  # the rate before a layer's reset() reads the world's time step
 

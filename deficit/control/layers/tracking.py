@@ -41,9 +41,8 @@ from deficit.control.layers.reference_sampler import SIM_HZ, ResampledReference
 from deficit.control.registry import LayerBase
 from deficit.model.rig import rig_for
 from deficit.motion.trajectory import ReferenceTrajectory
-from deficit.skeleton.dynamics import (
-    Kinematics, inertia_from_pybullet, quat_conj, quat_mul, quat_to_rotvec, rotvec_to_quat, state_velocity,
-)
+from deficit.skeleton.dynamics import Kinematics, inertia_from_pybullet, state_velocity
+from deficit.skeleton.kinematics import quat_conj, quat_mul, quat_to_rotvec, rotvec_to_quat
 from deficit.skeleton.humanoid import SOLE_POINT_M
 
 SOLE_POINT = SOLE_POINT_M  # the built-in humanoid's (the rig holds every character's own)

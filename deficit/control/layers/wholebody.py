@@ -33,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import nnls
 
-from deficit.skeleton.dynamics import quat_conj, quat_mul, quat_to_rotvec
+from deficit.skeleton.kinematics import quat_conj, quat_mul, quat_to_rotvec
 from deficit.control.layers.tracking import TrackingLayer
 
 

@@ -101,7 +101,6 @@ def build_mass_model(arg: str) -> MassModel:
     units = parse_muscles(mus_path, body_names)
     sha = _hash_inputs(skel_path, mus_path)
     W = SOURCE_TO_WORLD
-    by_name = {n.name: n for n in nodes}
     root = nodes[0]
 
     # link frames: at the parent joint's origin, world-aligned; positions relative to the root joint

@@ -27,6 +27,24 @@ class StoredEpisode:
     source: str
     warnings: list[str] = field(default_factory=list)
 
+    def resimulate(self, frame_callback=None):
+        """Run the episode again (deterministic: same config, same numbers) with `frame_callback`
+        (called at every recorded frame); returns (EpisodeResult, warnings), the warnings adding one
+        when the re-simulation's survival differs from the stored row (code or model changed)."""
+        from deficit.sim.episode import run_episode
+
+        res = run_episode(self.config, traces=False, frame_callback=frame_callback)
+        warnings = list(self.warnings)
+        if self.row is not None:
+            try:
+                want = int(self.row["survived_frames"])
+            except (KeyError, TypeError, ValueError):
+                want = None
+            if want is not None and want != res.survived_frames:
+                warnings.append(f"episode {self.config.episode_id()}: the re-simulation survived {res.survived_frames} "
+                                f"frames, the stored row says {want}; the code or model changed since the sweep")
+        return res, warnings
+
 
 def _read_json(path: Path):
     try:
