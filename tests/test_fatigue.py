@@ -21,7 +21,9 @@ import pandas as pd
 import pytest
 
 from deficit.experiments.config import ExperimentError, apply_overrides
-from deficit.experiments.fatigue import fatigue_table
+from deficit.experiments.fatigue import (
+    FATIGUE_DECIDES_MIN_S, FATIGUE_DECIDES_RATIO, fatigue_decides, fatigue_table, is_reference, level_decides,
+)
 from deficit.experiments.plan import expand
 from deficit.experiments.sweep import run_sweep
 from deficit.muscles.activation import (
@@ -181,10 +183,95 @@ def test_fatigue_table_counts_censoring_and_flags_non_monotone():
     assert not fatigue_table(pd.DataFrame(rows))["monotone"].any()
 
 
+def test_fatigue_decides_rule_closed_form():
+    assert (FATIGUE_DECIDES_RATIO, FATIGUE_DECIDES_MIN_S) == (1.5, 2.0)
+    # the fatigued episode reached the cap: fatigue ended nothing, whatever the twin did
+    assert fatigue_decides(120.0, True, 120.0, True) is False
+    assert fatigue_decides(120.0, True, 30.0, False) is False
+    # it failed, the twin survived to the cap: fatigue decided (the measured 100 % walk: 89.1 s vs > 120 s)
+    assert fatigue_decides(89.1, False, 120.0, True) is True
+    # both failed: the twin must last >= 1.5x and >= 2 s longer
+    assert fatigue_decides(16.6, False, 18.3, False) is False  # the measured 60 % walk: the controller's
+    assert fatigue_decides(1.2, False, 2.4, False) is False    # 20 %: 2x longer but only 1.2 s
+    assert fatigue_decides(10.0, False, 15.0, False) is True   # exactly 1.5x and 5 s
+    assert fatigue_decides(10.0, False, 14.9, False) is False
+    assert fatigue_decides(3.0, False, 5.0, False) is True     # 1.67x and exactly 2 s
+    assert fatigue_decides(3.0, False, 4.9, False) is False
+    assert fatigue_decides(math.nan, False, 5.0, True) is None  # an error: no outcome
+    assert level_decides([True, True, False]) is True and level_decides([True, False]) is False
+    assert level_decides([None]) is None and level_decides([True, None, None]) is True
+
+
+def _fat_row(level, seed, ttf, reason, cap_frames=1800, ref=False):
+    return {"motion": "m", "target": "g", "side": "left", "level": level, "seed": seed, "fall_reason": reason,
+            "sim_time_s": ttf, "time_to_failure_s": ttf, "clip_frames": cap_frames, "ttf_censored": reason == "",
+            "fatigue_first_group": "" if ref else "g@left", "fatigue_first_s": math.nan if ref else 5.0,
+            "fatigue_most_group": "" if ref else "g@left", "fatigue_most_mf": math.nan if ref else 0.2,
+            "fatigue_reference": ref}
+
+
+def test_fatigue_table_sets_the_reference_beside_and_says_whether_fatigue_decides():
+    cap = 60.0  # 1800 frames at 30 Hz
+    rows = [
+        # 100 %: both seeds fail with fatigue (40, 50 s), their twins reach the cap: fatigue decides 2/2
+        _fat_row(1.0, 0, 40.0, "pelvis_low"), _fat_row(1.0, 1, 50.0, "tracking_lost"),
+        _fat_row(1.0, 0, cap, "", ref=True), _fat_row(1.0, 1, cap, "", ref=True),
+        # 60 %: seed 0's twin fails about as soon (21 vs 20 s: not decided), seed 1's much later (45 vs 20 s)
+        _fat_row(0.6, 0, 20.0, "pelvis_low"), _fat_row(0.6, 1, 20.0, "pelvis_low"),
+        _fat_row(0.6, 0, 21.0, "pelvis_low", ref=True), _fat_row(0.6, 1, 45.0, "tracking_lost", ref=True),
+        # 20 %: the twin of seed 1 errored (no outcome): one pair, the controller's failure (3 vs 2 s)
+        _fat_row(0.2, 0, 2.0, "tracking_lost"), _fat_row(0.2, 1, 2.0, "tracking_lost"),
+        _fat_row(0.2, 0, 3.0, "tracking_lost", ref=True),
+        dict(_fat_row(0.2, 1, math.nan, "error:Timeout", ref=True), ttf_censored=False),
+    ]
+    tab = fatigue_table(pd.DataFrame(rows))
+    assert list(tab["level"]) == [1.0, 0.6, 0.2]
+    assert list(tab["seeds"]) == [2, 2, 2] and list(tab["ref_seeds"]) == [2, 2, 1]
+    assert list(tab["ttf_mean_s"]) == [45.0, 20.0, 2.0]
+    assert list(tab["ref_ttf_mean_s"]) == [60.0, 33.0, 3.0]
+    assert list(tab["ref_censored"]) == [2, 0, 0]
+    assert list(tab["paired_seeds"]) == [2, 2, 1] and list(tab["decides_seeds"]) == [2, 1, 0]
+    assert list(tab["fatigue_decides"]) == [True, False, False]  # 1 of 2 is not more than half
+    assert list(tab["ref_fall_reasons"]) == ["", "pelvis_low;tracking_lost", "tracking_lost"]
+    assert tab["ref_monotone"].all() and tab["monotone"].all()
+    # without references (--no-fatigue-reference, older files): the columns are there, empty
+    plain = fatigue_table(pd.DataFrame([r for r in rows if not r["fatigue_reference"]]))
+    assert list(plain["ref_seeds"]) == [0, 0, 0] and plain["ref_ttf_mean_s"].isna().all()
+    assert list(plain["fatigue_decides"]) == [None, None, None]
+    old = pd.DataFrame([{k: v for k, v in r.items() if k != "fatigue_reference"} for r in rows[:2]])
+    assert list(fatigue_table(old)["seeds"]) == [2]  # files written before the column: all fatigued
+
+
+def test_fatigue_sweep_plans_a_no_fatigue_twin_per_episode():
+    kw = dict(motions=["balance"], groups=["hip_abductors"], levels=[1.0, 0.4], seeds=2, fatigue=True,
+              fatigue_cap_s=30)
+    plan = expand(apply_overrides(None, **kw))
+    assert len(plan.configs) == 8
+    fat, ref = plan.configs[0::2], plan.configs[1::2]
+    assert not any(is_reference(c) for c in fat) and all(is_reference(c) for c in ref)
+    for f, r in zip(fat, ref):  # the same episode but 3CC-r off
+        assert (r.level, r.seed, r.duration_s, r.strength) == (f.level, f.seed, f.duration_s, f.strength)
+        assert r.options == {"stop_at_failure": True, "fatigue_reference": True}
+    assert len({c.episode_id() for c in plan.configs}) == 8
+    without = expand(apply_overrides(None, **kw, fatigue_reference=False))
+    assert [c.episode_id() for c in without.configs] == [c.episode_id() for c in fat]
+    assert without.fingerprint != plan.fingerprint
+    with pytest.raises(ExperimentError, match="cannot be set in a fatigue sweep"):
+        experiment_with_options({"fatigue_reference": True})  # the sweep sets it itself
+
+
+def experiment_with_options(options):
+    from deficit.experiments.config import experiment_from_dict
+
+    return experiment_from_dict({"motions": ["balance"], "groups": ["hip_abductors"], "fatigue": True,
+                                 "options": options})
+
+
 def test_fatigue_experiment_settings_and_errors():
     exp = apply_overrides(None, motions=["balance"], groups=["hip_abductors"], levels=[1.0, 0.4], fatigue=True,
                           fatigue_cap_s=30)
-    assert (exp.criterion, exp.fatigue_cap_s, exp.fatigue_recruitment) == ("survival", 30.0, "instant")
+    assert (exp.criterion, exp.fatigue_cap_s, exp.fatigue_recruitment, exp.fatigue_reference) == (
+        "survival", 30.0, "instant", True)
     plan = expand(exp)
     assert {c.duration_s for c in plan.configs} == {30.0}
     assert plan.configs[0].options == {"fatigue": True, "fatigue_recruitment": "instant", "stop_at_failure": True}
@@ -230,23 +317,38 @@ def test_fatigue_sweep_end_to_end_interrupted_and_resumed(tmp_path):
         run_sweep(exp, out, progress=_stop_after_first)
     assert len(list((out / "parts").glob("*.json"))) == 1
     s = run_sweep(exp, out)
-    assert (s.skipped, s.ran, s.complete) == (1, 1, True)
+    # 2 levels x (the fatigued episode + its no-fatigue twin): 1 stored before the interruption, 3 now
+    assert (s.total, s.skipped, s.ran, s.complete) == (4, 1, 3, True)
     ep = s.episodes
+    assert list(ep["fatigue_reference"]) == [False, True, False, True]
     assert ep["ttf_censored"].all() and (ep["time_to_failure_s"] == 1.5).all()  # nothing fails within 1.5 s
-    assert (ep["fatigue_most_group"].str.contains("@")).all() and (ep["fatigue_most_mf"] > 0).all()
-    assert (ep["fatigue_most_mf"] < F * 1.5 + 1e-9).all()  # M_F grows at most F per s (at M_A = 1)
+    fatigued, refs = ep[~ep["fatigue_reference"]], ep[ep["fatigue_reference"]]
+    assert (fatigued["fatigue_most_group"].str.contains("@")).all() and (fatigued["fatigue_most_mf"] > 0).all()
+    assert (fatigued["fatigue_most_mf"] < F * 1.5 + 1e-9).all()  # M_F grows at most F per s (at M_A = 1)
+    assert (refs["fatigue_most_group"] == "").all() and refs["fatigue_most_mf"].isna().all()  # 3CC-r off
+    # fatigue changes the episode: the twins' activations differ (same seed, same cap)
+    assert not np.allclose(fatigued["effort"].to_numpy(), refs["effort"].to_numpy(), rtol=0, atol=0)
     fat = pd.read_csv(out / "fatigue.csv")
     assert list(fat["level"]) == [1.0, 0.2] and list(fat["censored"]) == [1, 1] and list(fat["cap_s"]) == [1.5, 1.5]
-    assert s.to_json()["fatigue"][0]["ttf_mean_s"] == 1.5
+    assert list(fat["ref_ttf_mean_s"]) == [1.5, 1.5] and list(fat["ref_censored"]) == [1, 1]
+    assert list(fat["fatigue_decides"]) == [False, False]  # neither failed: fatigue decided nothing
+    assert s.to_json()["fatigue"][0]["ttf_mean_s"] == 1.5 and s.to_json()["fatigue"][0]["paired_seeds"] == 1
+    tol = pd.read_csv(out / "tolerance.csv")  # the references are not tolerance outcomes
+    assert list(tol["seeds"]) == [1] and tol["complete"].all()
     plan = json.loads((out / "plan.json").read_text())
     assert all(c["options"]["stop_at_failure"] and c["duration_s"] == 1.5 for c in plan["configs"])
+    assert [bool(c["options"].get("fatigue")) for c in plan["configs"]] == [True, False, True, False]
+    assert (run_sweep(exp, out).ran, len(list((out / "parts").glob("*.json")))) == (0, 0)  # finished: nothing to run
 
     from deficit.report.html import render_report
 
     rep = render_report(out)
     assert [f["level"] for f in rep.summary["fatigue"]] == [1.0, 0.2]
+    assert [f["ref_ttf_mean_s"] for f in rep.summary["fatigue"]] == [1.5, 1.5]
+    assert rep.summary["episodes"] == 2  # the fatigued ones; the references only in the fatigue section
     assert any(f["name"] == "balance__fatigue" for f in rep.summary["figures"])
-    assert "Fatigue to failure" in rep.html.read_text()
+    page = rep.html.read_text()
+    assert "Fatigue to failure" in page and "no fatigue: ttf mean s" in page and "fatigue decides" in page
 
 
 def test_stop_at_failure_ends_the_episode_at_the_lost_tracking():

@@ -107,8 +107,11 @@ def _fatigue_table(fat):
 
     table = Table(title=Text(f"fatigue to failure: time to failure in s ('>' censored at the cap); the group whose "
                              f"force-weighted M_F first reached {FATIGUE_THRESHOLD:.0%}, and the most fatigued at the end"))
-    for col in ("motion", "target", "side", "level", "ttf s", "cens.", "first", "most (M_F)", "failure"):
-        table.add_column(col, justify="right" if col in ("level", "ttf s", "cens.") else "left")
+    has_ref = "ref_seeds" in fat and bool((fat["ref_seeds"] > 0).any())
+    cols = ("motion", "target", "side", "level", "ttf s", "cens.", "first", "most (M_F)", "failure") + (
+        ("no fatigue: ttf s", "fatigue decides") if has_ref else ())
+    for col in cols:
+        table.add_column(col, justify="right" if col in ("level", "ttf s", "cens.", "no fatigue: ttf s") else "left")
     for _, r in fat.iterrows():
         ttf = f"{r['ttf_mean_s']:.1f}" if r["seeds"] == 1 else f"{r['ttf_mean_s']:.1f} ({r['ttf_min_s']:.1f}-{r['ttf_max_s']:.1f})"
         if r["censored"] == r["seeds"]:
@@ -118,6 +121,14 @@ def _fatigue_table(fat):
         level = _fmt_level(r["level"]) + ("" if bool(r["monotone"]) else " (non-monotone)")
         cells = [Path(str(r["motion"])).name, str(r["target"]), str(r["side"]), level, ttf,
                  f"{int(r['censored'])}/{int(r['seeds'])}", first, most, str(r["fall_reasons"])]
+        if has_ref:
+            if int(r["ref_seeds"]) == 0:
+                cells += ["-", "-"]
+            else:
+                rt = f">{r['cap_s']:.0f}" if r["ref_censored"] == r["ref_seeds"] else f"{r['ref_ttf_mean_s']:.1f}"
+                d = r["fatigue_decides"]
+                verdict = "-" if d is None or d != d else ("yes" if d else "no")
+                cells += [rt, f"{verdict} ({int(r['decides_seeds'])}/{int(r['paired_seeds'])})"]
         table.add_row(*[Text(c) for c in cells])
     return table
 
@@ -173,6 +184,7 @@ def sweep(
     fatigue: Annotated[Optional[bool], typer.Option("--fatigue/--no-fatigue", help="Fatigue to failure: 3CC-r fatigue on, every level run until its first failure (a fall or the tracking lost) or --fatigue-cap-s, looping a looping clip (others hold their last frame); records the time to failure (censored at the cap) and which group fatigued first / most (fatigue.csv). Survival criterion only; no --duration.")] = None,
     fatigue_cap_s: Annotated[Optional[float], typer.Option("--fatigue-cap-s", help="With --fatigue: simulated s after which an episode that has not failed is stopped and its time to failure censored (default 120).")] = None,
     fatigue_recruitment: Annotated[Optional[str], typer.Option("--fatigue-recruitment", help="With --fatigue: 'instant' (default: 3CC-r with L_D, L_R -> infinity, so only fatigue limits the muscles, as the episodes have no activation dynamics) or 'rate_limited' (MuscleVAE's L_D = L_R = 50/s, whose rate limit alone makes the stable-PD balance fall in 1 s and the walk in 0.2 s).")] = None,
+    fatigue_reference: Annotated[Optional[bool], typer.Option("--fatigue-reference/--no-fatigue-reference", help="With --fatigue: also run every episode with fatigue off (same seed, stop rule and cap; default on), so fatigue.csv says whether fatigue or the controller ended it (fatigue_decides).")] = None,
     episode_timeout: Annotated[Optional[float], typer.Option("--episode-timeout", help="Wall s after which a local episode is recorded as error:Timeout (retried on resume).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout (progress goes to stderr).")] = False,
     episode_fn: Annotated[Optional[str], typer.Option("--episode-fn", hidden=True)] = None,
@@ -223,7 +235,7 @@ def sweep(
                               tolerate_rate=tolerate_rate, refine=refine, criterion=criterion,
                               reserve_tolerance=reserve_tolerance, capacity_contacts=capacity_contacts,
                               capacity_source=capacity_source, fatigue=fatigue, fatigue_cap_s=fatigue_cap_s,
-                              fatigue_recruitment=fatigue_recruitment)
+                              fatigue_recruitment=fatigue_recruitment, fatigue_reference=fatigue_reference)
         character = _load_ref(character_ref)() if character_ref else load_character(exp.model)
         plan = expand(exp, character)
         if out is None:

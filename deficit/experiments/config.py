@@ -149,6 +149,8 @@ EPISODE_OPTIONS: dict[str, tuple[str, Any]] = {
                             lambda v: v in ("rate_limited", "instant")),
     # end the episode at its first failure, a lost tracking included (deficit sweep --fatigue sets it)
     "stop_at_failure": ("true or false", lambda v: isinstance(v, bool)),
+    # a label, no physics: the no-fatigue reference episode of a fatigue sweep (deficit.experiments.fatigue)
+    "fatigue_reference": ("true or false", lambda v: isinstance(v, bool)),
     "f0_scale": ("a finite number > 0", lambda v: _is_number(v) and v > 0),
     "coordinator_every": ("an integer >= 1", lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1),
     # a TEST PERTURBATION (deficit.sim.perturb), only when a file asks for it: a lateral push at the pelvis
@@ -274,6 +276,9 @@ class Experiment(BaseModel):
     fatigue: bool = False
     fatigue_cap_s: float = Field(DEFAULT_FATIGUE_CAP_S, gt=0, allow_inf_nan=False)
     fatigue_recruitment: Literal[FATIGUE_RECRUITMENTS] = DEFAULT_SWEEP_RECRUITMENT
+    # with fatigue: beside every fatigued episode its twin with 3CC-r off (same seed, stop rule, cap),
+    # so fatigue.csv can say whether fatigue or the controller ended it (fatigue_decides)
+    fatigue_reference: bool = True
 
     @field_validator("motions", mode="before")
     @classmethod
@@ -323,7 +328,7 @@ class Experiment(BaseModel):
             raise ValueError("duration_s (--duration) cannot be given with fatigue (--fatigue): each episode runs "
                              "to its first failure or fatigue_cap_s (--fatigue-cap-s); give that instead")
         clash = {k: self.options[k] for k in ("fatigue", "activation_dynamics", "stop_at_failure",
-                                              "fatigue_recruitment") if k in self.options}
+                                              "fatigue_recruitment", "fatigue_reference") if k in self.options}
         if clash:
             raise ValueError(f"options: {clash} cannot be set in a fatigue sweep (it sets 3CC-r fatigue, its "
                              "recruitment (fatigue_recruitment, --fatigue-recruitment) and stop_at_failure itself)")
@@ -357,7 +362,8 @@ FIELD_FLAGS = {"motions": "--motion", "groups": "--group", "muscles": "--muscle"
                "refine": "--refine", "criterion": "--criterion", "reserve_tolerance": "--reserve-tolerance",
                "capacity_contacts": "--capacity-contacts", "capacity_source": "--capacity-source",
                "fatigue": "--fatigue", "fatigue_cap_s": "--fatigue-cap-s",
-               "fatigue_recruitment": "--fatigue-recruitment"}
+               "fatigue_recruitment": "--fatigue-recruitment",
+               "fatigue_reference": "--fatigue-reference/--no-fatigue-reference"}
 
 
 def _format_validation_error(err: ValidationError, source: str, flags: bool = False) -> str:
@@ -439,6 +445,7 @@ def apply_overrides(
     fatigue: bool | None = None,
     fatigue_cap_s: float | None = None,
     fatigue_recruitment: str | None = None,
+    fatigue_reference: bool | None = None,
     base_dir: str | os.PathLike | None = None,
 ) -> Experiment:
     """The experiment with command-line flags applied (None/empty = not given).
@@ -485,7 +492,7 @@ def apply_overrides(
                        ("criterion", criterion), ("reserve_tolerance", reserve_tolerance),
                        ("capacity_contacts", capacity_contacts), ("capacity_source", capacity_source),
                        ("fatigue", fatigue), ("fatigue_cap_s", fatigue_cap_s),
-                       ("fatigue_recruitment", fatigue_recruitment)):
+                       ("fatigue_recruitment", fatigue_recruitment), ("fatigue_reference", fatigue_reference)):
         if value is not None:
             data[key] = value
     for m in data["motions"]:

@@ -18,7 +18,7 @@ from typing import Any
 
 from deficit.experiments.config import Experiment
 from deficit.experiments.errors import SweepError, UnknownNameError
-from deficit.experiments.fatigue import fatigue_options
+from deficit.experiments.fatigue import fatigue_options, with_references
 from deficit.experiments.provenance import sha256_file
 from deficit.sim.records import RESULT_SCHEMA_VERSION, TOGETHER_SEPARATOR, EpisodeConfig, canonical_json, stable_hash
 
@@ -224,6 +224,8 @@ def expand(exp: Experiment, character=None) -> SweepPlan:
                                 identity=dict(identity),
                             )
                         )
+    if exp.fatigue and exp.fatigue_reference:  # each fatigued episode followed by its no-fatigue twin
+        configs = with_references(configs)
     ids = [c.episode_id() for c in configs]
     dup = {i for i in ids if ids.count(i) > 1}
     if dup:

@@ -20,7 +20,7 @@ from typing import Any, Mapping, Sequence
 from deficit import __version__
 from deficit.experiments.checks import verified_rows
 from deficit.experiments.errors import SweepError
-from deficit.experiments.fatigue import FATIGUE_CSV, fatigue_table
+from deficit.experiments.fatigue import FATIGUE_CSV, fatigue_table, is_reference, split_reference
 from deficit.experiments.fileio import atomic_write_csv, atomic_write_json, atomic_write_parquet, read_json, write_traces
 from deficit.experiments.layout import (
     ERRORS,
@@ -85,7 +85,8 @@ def write_tables(out: Path, configs: Sequence[EpisodeConfig], groups: Sequence[s
         good = df[df["clip_frames"] > 0].groupby("motion")["clip_frames"].max()
         fill = (df["clip_frames"] == 0) & df["motion"].isin(good.index)
         df.loc[fill, "clip_frames"] = df.loc[fill, "motion"].map(good).astype("int64")
-    tol = tolerance_table(df, configs, tolerate_rate)
+    # a fatigue sweep's no-fatigue references are in episodes.* and fatigue.csv, not in the tolerance rows
+    tol = tolerance_table(split_reference(df)[0], [c for c in configs if not is_reference(c)], tolerate_rate)
     if reserve_tolerance is None or capacity_contacts is None or capacity_source is None:  # the sweep's own settings (a reader's consolidate())
         m = read_json(out / MANIFEST)
         mc = ((m or {}).get("config") or {}) if isinstance(m, dict) else {}

@@ -30,7 +30,7 @@ from deficit.experiments.checks import verified_rows
 from deficit.experiments.config import Experiment
 from deficit.experiments.errors import SweepError
 from deficit.experiments.executors import DEFAULT_EPISODE_FN, episode_fn_ref, run_dask, run_local
-from deficit.experiments.fatigue import fatigue_table
+from deficit.experiments.fatigue import fatigue_table, is_reference, split_reference, with_references
 from deficit.experiments.fileio import atomic_write_json, read_json, remove_temp_files
 from deficit.experiments.layout import MANIFEST, PARTS_DIR, PLAN, REJECTED_DIR, TRACES_DIR
 from deficit.experiments.plan import SweepPlan, expand, load_character, preflight
@@ -265,9 +265,11 @@ def run_sweep(
                 _df, tol_now = write_tables(out, plan.configs, plan.groups, rows, tolerate_rate=rate,
                                             reserve_tolerance=reserve_tol, capacity_contacts=cap_contacts,
                                      capacity_source=cap_source)
-                extra = refine_configs(tol_now, plan.configs, refine)
+                extra = refine_configs(tol_now, [c for c in plan.configs if not is_reference(c)], refine)
                 if not extra:
                     break
+                if plan.experiment.get("fatigue") and plan.experiment.get("fatigue_reference", True):
+                    extra = with_references(extra)  # a bisected level gets its no-fatigue twins too
                 plan.configs.extend(extra)
                 write_plan(out, plan)
                 new_ids = [c.episode_id() for c in extra]
@@ -341,7 +343,7 @@ def run_sweep(
         tolerance=tol,
         errors=errors,
         # a fatigue sweep's 100 % episodes are meant to fail (in time): no "fails without any deficit" warning
-        warnings=warnings + ((([] if plan.experiment.get("fatigue") else _baseline_warnings(df))
+        warnings=warnings + ((([] if plan.experiment.get("fatigue") else _baseline_warnings(split_reference(df)[0]))
                               + non_monotone_warnings(tol)) if survival else []),
         criterion=criterion,
         capacity=cap_info,

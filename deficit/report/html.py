@@ -29,7 +29,7 @@ from markupsafe import Markup
 from .. import __version__
 from . import plots as P
 from . import tables as T
-from ..experiments.fatigue import fatigue_table
+from ..experiments.fatigue import FATIGUE_DECIDES_MIN_S, FATIGUE_DECIDES_RATIO, fatigue_table
 from ..experiments.tolerance import DEFAULT_TOLERATE_RATE
 from ..sim.fatigue import FATIGUE_THRESHOLD
 from .load import KEY, load_results
@@ -123,21 +123,39 @@ def _fatigue_section(ep: pd.DataFrame, levels: list[float], files_dir: Path, rel
     shown_cols = {"level": "level", "seeds": "seeds", "ttf_mean_s": "ttf mean s", "ttf_min_s": "min s",
                   "ttf_max_s": "max s", "censored": "censored", "cap_s": "cap s", "first_group": "fatigued first",
                   "first_s_mean": "at s", "most_group": "most fatigued", "most_mf_mean": "its M_F",
-                  "fall_reasons": "failure", "monotone": "monotone"}
+                  "fall_reasons": "failure", "monotone": "monotone",
+                  "ref_ttf_mean_s": "no fatigue: ttf mean s", "ref_censored": "no fatigue: censored",
+                  "ref_fall_reasons": "no fatigue: failure", "decides_seeds": "fatigue decides (seeds)",
+                  "fatigue_decides": "fatigue decides"}
     motions = []
     for motion in sorted(tab["motion"].unique()):
         m_tab = tab[tab["motion"] == motion]
         m_levels = sorted(m_tab["level"].unique(), reverse=True)
         plot = P.fatigue_curves(tab, motion, m_levels, files_dir)
         figures.append(plot)
-        shown = m_tab.drop(columns=["motion"]).rename(columns=shown_cols)
+        shown = m_tab.drop(columns=["motion"])
+        has_ref = bool((shown["ref_seeds"] > 0).any())
+        # the references' seeds, range and monotone flag stay in the CSV; shown: mean, censored, failure, verdict
+        shown = shown.drop(columns=["ref_seeds", "ref_ttf_min_s", "ref_ttf_max_s", "paired_seeds", "ref_monotone"]
+                           + ([] if has_ref else ["ref_ttf_mean_s", "ref_censored", "ref_fall_reasons",
+                                                  "decides_seeds", "fatigue_decides"]))
+        if has_ref:
+            shown["decides_seeds"] = [f"{int(k)}/{int(n)}" for k, n in zip(m_tab["decides_seeds"], m_tab["paired_seeds"])]
+            shown["fatigue_decides"] = shown["fatigue_decides"].map(
+                lambda v: "—" if v is None or (isinstance(v, float) and math.isnan(v)) else ("yes" if v else "no"))
+        shown = shown.rename(columns=shown_cols)
         shown["level"] = shown["level"].map(T.level_percent)
         motions.append({"name": motion, "figure": _embed(plot, rel_dir), "table": table_html(shown, digits=3)})
     note = (f"Each level ran with 3CC-r fatigue on until its first failure or the cap; times of censored episodes "
             f"(no failure within the cap) count as the cap. 'Fatigued first': the group@side whose force-weighted "
             f"fatigued fraction M_F first reached {FATIGUE_THRESHOLD:.0%}; 'most fatigued': the largest at the "
             "episode's end (most common over the seeds). 'Monotone' False: a weaker level lasted longer than a "
-            "stronger one (not true by construction in closed loop).")
+            "stronger one (not true by construction in closed loop). "
+            + (f"'No fatigue': the same episode (seed, stop rule, cap) with 3CC-r off, drawn as the dashed curve. "
+               f"'Fatigue decides' (deficit.experiments.fatigue.fatigue_decides): the fatigued episode failed and its "
+               f"no-fatigue twin reached the cap, or lasted at least {FATIGUE_DECIDES_RATIO:g}x and "
+               f"{FATIGUE_DECIDES_MIN_S:g} s longer; a level's verdict is that of more than half its seeds. Otherwise "
+               "the controller, not fatigue, ended the episode." if (tab["ref_seeds"] > 0).any() else ""))
     return {"note": note, "motions": motions}, tab
 
 
@@ -235,7 +253,9 @@ def render_report(results_dir: str | Path, out_html: str | Path | None = None,
             "failures": table_html(m_fail, digits=2) if len(m_fail) else None,
         })
 
-    fatigue, fatigue_tab = _fatigue_section(ep, levels, files_dir, rel_dir, figures)
+    refs = results.fatigue_reference
+    fatigue, fatigue_tab = _fatigue_section(pd.concat([ep, refs], ignore_index=True) if refs is not None and len(refs)
+                                            else ep, levels, files_dir, rel_dir, figures)
     if fatigue is not None:
         tables_written["fatigue"] = files_dir / "fatigue_table.csv"
         fatigue_tab.to_csv(tables_written["fatigue"], index=False)

@@ -23,6 +23,7 @@ from pathlib import Path
 import pandas as pd
 
 from deficit.experiments.checks import part_problems
+from deficit.experiments.fatigue import split_reference
 
 EPISODE_COLUMNS = [
     "episode_id", "motion", "target", "muscles", "side", "level", "seed",
@@ -46,6 +47,9 @@ class Results:
     in_progress: bool
     warnings: list[str] = field(default_factory=list)
     capacity: pd.DataFrame | None = None  # capacity.csv (the capacity criterion's rows), None if absent
+    # a fatigue sweep's no-fatigue reference episodes (deficit.experiments.fatigue.split_reference): kept
+    # out of `episodes` (every table and figure but the fatigue section reads the fatigued episodes)
+    fatigue_reference: pd.DataFrame | None = None
 
     @property
     def motions(self) -> list[str]:
@@ -224,6 +228,10 @@ def load_results(results_dir: str | Path) -> Results:
     episodes = pd.concat(frames, ignore_index=True)
     episodes = episodes.drop_duplicates(subset="episode_id", keep="last")
     episodes = normalize_episodes(episodes)
+    if "fatigue_reference" in episodes.columns:
+        episodes["fatigue_reference"] = _coerce_bool(episodes["fatigue_reference"])
+    episodes, references = split_reference(episodes)
+    episodes, references = episodes.reset_index(drop=True), references.reset_index(drop=True)
 
     manifest: dict = {}
     manifest_path = root / "manifest.json"
@@ -247,4 +255,4 @@ def load_results(results_dir: str | Path) -> Results:
                    or manifest.get("complete") is False)
     if capacity is not None and not len(episodes):
         in_progress = not bool(manifest.get("complete_capacity", True))
-    return Results(root, episodes, manifest, tolerance, in_progress, warnings, capacity)
+    return Results(root, episodes, manifest, tolerance, in_progress, warnings, capacity, references)

@@ -253,6 +253,13 @@ def fatigue_curves(fatigue: pd.DataFrame, motion: str, levels: list[float], out_
             ax.plot(x[none], y[none], ls="none", marker=marker, color=color, ms=5)
             ax.plot(x[part], y[part], ls="none", marker=marker, mfc="white", mec=color, ms=6)
             ax.plot(x[full], y[full], ls="none", marker="^", mfc="white", mec=color, ms=8)
+            if "ref_seeds" in e and (e["ref_seeds"] > 0).any():  # the no-fatigue reference: dashed, same colour
+                ry = e["ref_ttf_mean_s"].to_numpy(dtype=float)
+                ax.plot(x, ry, ls="--", color=color, lw=1.2, marker=marker, mfc="white", mec=color, ms=4,
+                        label=experiment_label(target, side, 30) + ", no fatigue")
+                rfull = (e["ref_censored"].to_numpy(dtype=int) == e["ref_seeds"].to_numpy(dtype=int)) & (
+                    e["ref_seeds"].to_numpy(dtype=int) > 0)
+                ax.plot(x[rfull], ry[rfull], ls="none", marker="^", mfc="white", mec=color, ms=8, alpha=0.6)
         cap = float(f["cap_s"].max())
         ax.axhline(cap, color="0.5", ls=":", lw=1.0)
         _strength_axis(ax, levels)
@@ -266,7 +273,8 @@ def fatigue_curves(fatigue: pd.DataFrame, motion: str, levels: list[float], out_
                 "Each level run with 3CC-r fatigue until its first failure (a fall or the tracking lost) or the cap "
                 "(dotted). Line: mean over seeds, bars: range; filled markers: every seed failed; open markers: some "
                 "seeds reached the cap (their time counts as the cap, so the mean is a lower bound); open triangles "
-                "at the cap: censored, no seed failed within it.",
+                "at the cap: censored, no seed failed within it. Dashed: the same episodes with fatigue off (the "
+                "no-fatigue reference, same seeds, stop rule and cap), when the sweep ran them.",
                 "fatigue", motion)
 
 

@@ -22,7 +22,8 @@ With 3CC-r fatigue on, the fatigued fraction of each muscle group is tracked at 
 and the fatigue-to-failure columns are set (deficit.sim.fatigue's rules). The option
 `stop_at_failure: true` (set by `deficit sweep --fatigue`) ends the episode at its first failure of
 the outcome rule, a lost tracking included, rather than only at a fall: its time to failure is then
-where it stopped, and the simulation after it is not run.
+where it stopped, and the simulation after it is not run. A fatigue sweep's no-fatigue reference
+episode (option `fatigue_reference: true`, 3CC-r off) gets its time to failure by the same rule.
 """
 from __future__ import annotations
 
@@ -234,8 +235,9 @@ def _run(config, character, sim, policy, layer, coordinator, want_traces, wall0,
         effort=effort, torque_shortfall=math.sqrt(short_num / short_cnt) if short_cnt else math.nan,
         wall_time_s=time.perf_counter() - wall0, sim_time_s=(step + 1) * dt,
     )
-    if fatigue is not None:
+    if fatigue is not None or res.fatigue_reference:  # a fatigue sweep's no-fatigue reference has a time too
         res.time_to_failure_s, res.ttf_censored = time_to_failure(res.fall_reason, res.fall_time_s, res.sim_time_s)
+    if fatigue is not None:
         for column, value in fatigue.summary().items():
             setattr(res, column, value)
     res.setup_s = setup_s  # wall s before the first physics step (not a table column)

@@ -17,7 +17,10 @@ Result schema — Version History
        consolidates, NaN / '' without a capacity result);
        `time_to_failure_s`, `ttf_censored`, `fatigue_first_group`, `fatigue_first_s`,
        `fatigue_most_group`, `fatigue_most_mf` (fatigue to failure, deficit.sim.fatigue: set by
-       episodes with 3CC-r on, NaN / False / '' otherwise and in older files).
+       episodes with 3CC-r on, NaN / False / '' otherwise and in older files);
+       `fatigue_reference` (True for the no-fatigue reference episode a fatigue sweep runs beside
+       each fatigued one, deficit.experiments.fatigue; from the episode option of that name; False
+       otherwise and in older files).
 """
 from __future__ import annotations
 
@@ -68,12 +71,13 @@ EPISODE_COLUMNS: tuple[str, ...] = (
     "fatigue_first_s",
     "fatigue_most_group",
     "fatigue_most_mf",
+    "fatigue_reference",
 )
 CAPACITY_EPISODE_COLUMNS = ("reserve_rms", "reserve_peak", "reserve_worst_action")  # later additions within v1
 FATIGUE_EPISODE_COLUMNS = ("time_to_failure_s", "ttf_censored", "fatigue_first_group", "fatigue_first_s",
-                           "fatigue_most_group", "fatigue_most_mf")  # later additions within v1
+                           "fatigue_most_group", "fatigue_most_mf", "fatigue_reference")  # later additions within v1
 INT_COLUMNS = ("seed", "survived_frames", "clip_frames")
-BOOL_COLUMNS = ("survived", "achieved", "success", "ttf_censored")
+BOOL_COLUMNS = ("survived", "achieved", "success", "ttf_censored", "fatigue_reference")
 STR_COLUMNS = ("episode_id", "motion", "target", "muscles", "side", "fall_reason", "trace_sha256",
                "reserve_worst_action", "fatigue_first_group", "fatigue_most_group")
 ACT_MEAN_PREFIX = "act_mean__"
@@ -269,6 +273,8 @@ class EpisodeResult:
         fatigue_first_s     when it did, s (NaN: none)
         fatigue_most_group  group@side with the largest force-weighted M_F at the end
         fatigue_most_mf     that fraction
+        fatigue_reference   True: the no-fatigue reference episode of a fatigue sweep (3CC-r off, the same
+                            seed, stop rule and cap as its fatigued twin); from the config's options
     traces: EpisodeTraces or None (run_episode(..., traces=False))
     """
 
@@ -304,6 +310,7 @@ class EpisodeResult:
     fatigue_first_s: float = math.nan
     fatigue_most_group: str = ""
     fatigue_most_mf: float = math.nan
+    fatigue_reference: bool = False
     group_activation: dict[str, dict[str, float]] = field(default_factory=dict)
     traces: EpisodeTraces | None = None
     cpu_time_s: float = math.nan  # CPU s of the episode's process (set by the sweep; not a column)
@@ -323,6 +330,8 @@ class EpisodeResult:
         self.side = config.side
         self.level = float(config.level)
         self.seed = int(config.seed)
+        # from the config, so an episode that raised (failure_result) is still told apart
+        self.fatigue_reference = bool(config.options.get("fatigue_reference", False))
 
     def summary_dict(self) -> dict[str, Any]:
         """JSON-compatible dict of everything but the traces."""
