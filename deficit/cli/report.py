@@ -1,5 +1,6 @@
-"""`deficit report RESULTS_DIR [-o report.html] [--json] [--gait]`: thin wrapper of deficit.report.html
-(--gait: deficit.report.gait's section, the healthy walk beside OpenSim's measured one)."""
+"""`deficit report RESULTS_DIR [-o report.html] [--json] [--gait] [--compare OTHER]`: thin wrapper of
+deficit.report.html (--gait: deficit.report.gait's section, the healthy walk beside OpenSim's measured one;
+--compare: deficit.report.across's section, the same experiment on another model)."""
 from __future__ import annotations
 
 import json
@@ -59,6 +60,12 @@ def report(
                                        "$DEFICIT_OPENSIM_REF or ../shared/reference/opensim)."),
     cache: Optional[Path] = typer.Option(None, "--cache", help="With --gait: the OpenSim cache folder (default "
                                          "$DEFICIT_OPENSIM_CACHE or ~/.cache/deficit/opensim)."),
+    compare: Optional[Path] = typer.Option(
+        None, "--compare", file_okay=False, dir_okay=True,
+        help="The results directory of the same experiment (same motion, weakened sets, sides, levels) on another "
+             "model (e.g. a sweep with --model mass:PATH): adds the section 'Across models' (both models' thresholds, "
+             "agree/differ within one step, each group's capacity ratio = its isometric capacity / the clip's demand, "
+             "and the ratio of the two), across_models.csv, and --json key 'across_models'."),
 ) -> None:
     """Build a self-contained HTML report from stored sweep results (never re-simulates).
 
@@ -77,8 +84,14 @@ def report(
             fail(f"{results_dir}: no such results directory")
         section = gait_section(results_dir, dest, ref=ref, cache=cache)
         extra = [section.as_extra()]
+    from ..experiments.across_models import SameExperimentError
+
+    if compare is not None and not compare.is_dir():
+        fail(f"--compare {compare}: no such results directory")
     try:
-        out = render_report(results_dir, dest, extra_sections=extra)
+        out = render_report(results_dir, dest, extra_sections=extra, compare=compare)
+    except SameExperimentError as exc:
+        fail(f"--compare {compare}: {exc}")
     except FileNotFoundError as exc:
         fail(C.os_error_message(exc) if exc.filename else str(exc).strip('"'))
     except OSError as exc:

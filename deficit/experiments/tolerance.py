@@ -275,6 +275,30 @@ def baseline_failures(episodes) -> list[str]:
     return out
 
 
+def grid_step(levels: Iterable[float]) -> float:
+    """The step of a level grid: the largest gap between consecutive levels (0.2 for 1, 0.8, ..., 0.2);
+    NaN with fewer than two levels."""
+    lv = sorted({round(float(x), 6) for x in levels}, reverse=True)
+    return max((a - b for a, b in zip(lv, lv[1:])), default=math.nan)
+
+
+def within_one_step(first_failing_a: float, first_failing_b: float, levels: Iterable[float]) -> bool:
+    """Do two thresholds of the same experiment agree within one step of its level grid? Compared on the
+    first failing level (the tolerated level is the grid level right above it); NaN (none fails down to the
+    lowest level) counts as one step below the lowest level. The one agreement rule (the report's "Across
+    models" section; the OpenSim comparison, deficit.osim.capacity)."""
+    lv = sorted({round(float(x), 6) for x in levels}, reverse=True)
+    step = grid_step(lv)
+    if math.isnan(step):
+        step = 0.0
+    below = (lv[-1] if lv else 0.0) - step
+
+    def pos(x):
+        return below if x is None or math.isnan(float(x)) else float(x)
+
+    return abs(pos(first_failing_a) - pos(first_failing_b)) <= step + 1e-9
+
+
 def check_refine_step(step: Any) -> float:
     """`step` as a float in (0, 1), or ValueError naming --refine."""
     if isinstance(step, bool) or not (isinstance(step, (int, float)) and 0 < step < 1):

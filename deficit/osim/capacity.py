@@ -199,9 +199,12 @@ def clip_thresholds(groups, levels=LEVELS) -> dict:
 
 
 def _within_one_step(a, b, levels) -> bool:
-    """Thresholds (first failing level, None = none down to the lowest) at most one step apart."""
-    ladder = [1.0, *levels, None]  # None: below the lowest level
-    return abs(ladder.index(a) - ladder.index(b)) <= 1
+    """Thresholds (first failing level, None = none down to the lowest) at most one step apart (the one
+    rule: deficit.experiments.tolerance.within_one_step, on the grid 1.0, *levels)."""
+    from deficit.experiments.tolerance import within_one_step
+
+    nan = float("nan")
+    return within_one_step(nan if a is None else a, nan if b is None else b, [1.0, *levels])
 
 
 def capacity_report(ref=None, cache=None, levels=LEVELS, groups=None, step: int = STEP_INTERVAL,

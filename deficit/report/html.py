@@ -161,11 +161,23 @@ def _fatigue_section(ep: pd.DataFrame, levels: list[float], files_dir: Path, rel
 
 def render_report(results_dir: str | Path, out_html: str | Path | None = None,
                   extra_sections: list[tuple[str, str]] | None = None,
-                  rule: str | float | None = None) -> ReportOutput:
+                  rule: str | float | None = None, compare: str | Path | None = None,
+                  ratio_fn=None) -> ReportOutput:
     """Build the report; see the module docstring. Never simulates. `rule`: the tolerance rule when
     the table must be recomputed from the episodes; None = the sweep's own (its manifest's
-    tolerate_rate, else the default rate), so a recomputed table agrees with tolerance.csv."""
+    tolerate_rate, else the default rate), so a recomputed table agrees with tolerance.csv.
+    `compare`: the results directory of the same experiment on another model: adds the section "Across
+    models" (deficit.report.across; SameExperimentError when it is not the same experiment), its table
+    across_models.csv and the summary's "across_models"; `ratio_fn` replaces its capacity ratios
+    (deficit.experiments.across_models.capacity_ratio; tests)."""
     results = load_results(results_dir)
+    across = None
+    if compare is not None:
+        from .across import across_models_section
+        from ..experiments.across_models import capacity_ratio
+
+        across = across_models_section(results, load_results(compare), ratio_fn or capacity_ratio)
+        extra_sections = [across[0]] + list(extra_sections or [])
     if rule is None:
         rule = float((results.manifest.get("config") or {}).get("tolerate_rate", DEFAULT_TOLERATE_RATE))
     out = Path(out_html) if out_html is not None else results.root / "report.html"
@@ -260,6 +272,9 @@ def render_report(results_dir: str | Path, out_html: str | Path | None = None,
         tables_written["fatigue"] = files_dir / "fatigue_table.csv"
         fatigue_tab.to_csv(tables_written["fatigue"], index=False)
 
+    if across is not None:
+        tables_written["across_models"] = files_dir / "across_models.csv"
+        across[1].to_csv(tables_written["across_models"], index=False)
     extra = [tuple(s) for s in (extra_sections or [])]
     for s in extra:
         figures.extend(s[2] if len(s) > 2 else [])
@@ -317,6 +332,7 @@ def render_report(results_dir: str | Path, out_html: str | Path | None = None,
                                        if c in tol.columns]].to_json(orient="records")),
         "warnings": baseline_failures + warnings,
         "fatigue": json.loads(fatigue_tab.to_json(orient="records")) if fatigue is not None else None,
+        "across_models": across[2] if across is not None else None,
     }
     return ReportOutput(out, files_dir, figures, tables_written, report_summary)
 

@@ -140,11 +140,14 @@ def _episode(motion, target, side, level, seed, fail_at, reason):
 
 def write_synthetic_results(
     out_dir: str | Path, *, in_progress: bool = False, with_tolerance: bool = True,
-    motions: tuple[str, ...] | None = None,
+    motions: tuple[str, ...] | None = None, model: str = "humanoid",
+    first_failing: dict[str, float | None] | None = None, levels: tuple[float, ...] = LEVELS,
 ) -> Path:
     """Write a results directory following the sweep's contract; returns its path.
 
     motions: only these motions' experiments (default: all of `EXPERIMENTS`).
+    model: the character named in the manifest's config (a cross-model pair differs only there and in
+    `first_failing`: target -> its first failing level, None = none, replacing EXPERIMENTS'); levels: the grid.
 
     in_progress: write only about three quarters of the episodes, as per-episode JSON files in
     parts/, no episodes.parquet, no tolerance.csv, manifest complete=False, and
@@ -157,7 +160,10 @@ def write_synthetic_results(
     for motion, target, side, fail_at, reason in EXPERIMENTS:
         if motions is not None and motion not in motions:
             continue
-        for level in LEVELS:
+        if first_failing is not None and target in first_failing:
+            fail_at = first_failing[target]
+            reason = reason or "pelvis_height"
+        for level in levels:
             for seed in SEEDS:
                 index += 1
                 if in_progress and index % 4 == 0:
@@ -174,7 +180,7 @@ def write_synthetic_results(
     groups = {f"{g}": [f"{m}_{s}" for m in ms for s in ("r", "l")] for g, ms in GROUPS_BASE.items()}
     manifest = {
         "deficit_version": "0.1.0", "git_commit": "0000000synthetic",
-        "config": {"motions": sorted(MOTIONS), "levels": list(LEVELS), "seeds": len(SEEDS),
+        "config": {"model": model, "motions": sorted(MOTIONS), "levels": list(levels), "seeds": len(SEEDS),
                    "experiments": [list(e[:3]) for e in EXPERIMENTS]},
         "hashes": {"model": "sha256:synthetic", "clips": {m: "sha256:synthetic" for m in MOTIONS}},
         "library_versions": {"numpy": np.__version__, "pandas": pd.__version__},
