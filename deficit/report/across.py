@@ -47,12 +47,25 @@ def result_set(results: Results, rule: float | str | None = None) -> dict:
     cfg_levels = (results.manifest.get("config") or {}).get("levels")
     if isinstance(cfg_levels, list) and cfg_levels:  # the grid as planned (refined levels are not the grid)
         levels = [float(x) for x in cfg_levels]
+    cfg = results.manifest.get("config") or {}
     return {"model": _model(results), "name": results.root.name, "tolerance": tol, "levels": levels,
-            "survival": bool(len(results.episodes))}
+            "survival": bool(len(results.episodes)), "duration_s": cfg.get("duration_s"),
+            "capacity_source": cfg.get("capacity_source") if results.capacity is not None else None}
 
 
-def _lv(x) -> str:
-    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else level_percent(float(x))
+def _settings(r: dict) -> str:
+    """How one side was run, as far as it matters for reading the thresholds."""
+    bits = []
+    if r["survival"]:
+        d = r.get("duration_s")
+        bits.append(f"episodes of {float(d):g} s" if isinstance(d, (int, float)) else "episodes of the motion's own length")
+    if r.get("capacity_source"):
+        bits.append(f"capacity criterion on the {r['capacity_source']}")
+    return ", ".join(bits) or "—"
+
+
+def _lv(x, none: str = "—") -> str:
+    return none if x is None or (isinstance(x, float) and math.isnan(x)) else level_percent(float(x))
 
 
 def _num(x, d=2) -> str:
@@ -79,11 +92,11 @@ def across_models_section(results: Results, other: Results, ratio_fn=capacity_ra
     rows = []
     for _, r in tab.iterrows():
         cells = [_html.escape(str(r["motion"])), _html.escape(str(r["target"])), _html.escape(str(r["side"])),
-                 f"{_lv(r['tolerated_a'])} / {_lv(r['first_failing_a'])}",
-                 f"{_lv(r['tolerated_b'])} / {_lv(r['first_failing_b'])}", _agree(r["survival_agree"])]
+                 f"{_lv(r['tolerated_a'])} / {_lv(r['first_failing_a'], 'none')}",
+                 f"{_lv(r['tolerated_b'])} / {_lv(r['first_failing_b'], 'none')}", _agree(r["survival_agree"])]
         if has_cap:
-            cells += [f"{_lv(r['tolerated_capacity_a'])} / {_lv(r['first_failing_capacity_a'])}",
-                      f"{_lv(r['tolerated_capacity_b'])} / {_lv(r['first_failing_capacity_b'])}",
+            cells += [f"{_lv(r['tolerated_capacity_a'])} / {_lv(r['first_failing_capacity_a'], 'none')}",
+                      f"{_lv(r['tolerated_capacity_b'])} / {_lv(r['first_failing_capacity_b'], 'none')}",
                       _agree(r["capacity_agree"])]
         action = str(r["action_a"] or r["action_b"]).replace("_", " ")
         if r["action_a"] and r["action_b"] and r["action_a"] != r["action_b"]:
@@ -104,13 +117,14 @@ def across_models_section(results: Results, other: Results, ratio_fn=capacity_ra
     if has_cap:
         summary += (f"<p>Capacity criterion: {sum(1 for v in tab['capacity_agree'] if v)} of "
                     f"{sum(1 for v in tab['capacity_agree'] if v is not None)} agree within one step.</p>")
-    cal = {s: _num(tab["calibration" + s].dropna().iloc[0], 3) if tab["calibration" + s].notna().any() else "—"
+    cal = {s: f"{float(tab['calibration' + s].dropna().iloc[0]):g}" if tab["calibration" + s].notna().any() else "—"
            for s in ("_a", "_b")}
     note = (
         f"<p>The same experiment ({n} weakened set(s), levels "
         f"{', '.join(level_percent(x) for x in sorted(set(a['levels']), reverse=True))}) on two characters: "
         f"<b>{_html.escape(a['model'])}</b> (this report, {_html.escape(a['name'])}) and "
-        f"<b>{_html.escape(b['model'])}</b> ({_html.escape(b['name'])}). Thresholds by the one tolerance rule on "
+        f"<b>{_html.escape(b['model'])}</b> ({_html.escape(b['name'])}); run with {_html.escape(_settings(a))} and "
+        f"{_html.escape(_settings(b))}. Tolerated / first failing level (“none”: no level fails) by the one tolerance rule on "
         "each side; <i>agree</i>: the first failing levels are at most one grid step apart "
         "(deficit.experiments.tolerance.within_one_step; “none” counts as one step below the lowest level).</p>"
         "<p><i>Capacity ratio</i> of a group (deficit.experiments.across_models.capacity_ratio): its own maximum "
