@@ -157,7 +157,7 @@ def test_options_are_the_ones_the_simulation_reads():
     assert read and read == set(EPISODE_OPTIONS), read ^ set(EPISODE_OPTIONS)
     good = {"sim_hz": 600, "coordinator": "network", "layer": "whole_body", "activation_dynamics": "first_order",
             "fatigue": True, "fatigue_recruitment": "instant", "stop_at_failure": True, "f0_scale": 1.5,
-            "coordinator_every": 2,
+            "coordinator_every": 2, "fatigue_reference": True,  # a label: a fatigue sweep's no-fatigue reference
             "push": {"impulse_n_s": 10.0, "at": "mid-stance"}}  # the test perturbation (deficit.sim.perturb)
     assert set(good) == set(EPISODE_OPTIONS)
     assert check_options(good) == good
