@@ -343,11 +343,13 @@ def test_fatigue_sweep_end_to_end_interrupted_and_resumed(tmp_path):
     from deficit.report.html import render_report
 
     rep = render_report(out)
+    page = rep.html.read_text()
     assert [f["level"] for f in rep.summary["fatigue"]] == [1.0, 0.2]
     assert [f["ref_ttf_mean_s"] for f in rep.summary["fatigue"]] == [1.5, 1.5]
-    assert rep.summary["episodes"] == 2  # the fatigued ones; the references only in the fatigue section
+    # the fatigued ones; the references only in the fatigue section
+    assert (rep.summary["episodes"], rep.summary["fatigue_reference_episodes"]) == (2, 2)
+    assert "4 of 4 planned episodes" in page
     assert any(f["name"] == "balance__fatigue" for f in rep.summary["figures"])
-    page = rep.html.read_text()
     assert "Fatigue to failure" in page and "no fatigue: ttf mean s" in page and "fatigue decides" in page
 
 

@@ -297,7 +297,8 @@ def render_report(results_dir: str | Path, out_html: str | Path | None = None,
         "generated": _dt.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z"),
         "report_version": __version__,
         "status": status,
-        "n_episodes": len(ep),
+        # every stored episode, a fatigue sweep's no-fatigue references too (the manifest plans them)
+        "n_episodes": len(ep) + (len(refs) if refs is not None else 0),
         "n_planned": results.manifest.get("episodes") if isinstance(results.manifest.get("episodes"), int) else None,
         "n_experiments": len(tol),
         "seeds": sorted(int(s) for s in ep["seed"].unique()),
@@ -324,6 +325,7 @@ def render_report(results_dir: str | Path, out_html: str | Path | None = None,
     report_summary = {
         "report": str(out), "files_dir": str(files_dir), "status": status,
         "episodes": len(ep), "experiments": len(tol), "tolerance_source": tol_source,
+        "fatigue_reference_episodes": len(refs) if refs is not None else 0,
         "figures": [{"name": p.name, "png": str(p.png), "svg": str(p.svg)} for p in figures],
         "tables": {k: str(v) for k, v in tables_written.items()},
         "tolerance": json.loads(tol[KEY + ["seeds", "tolerated_level", "first_failing_level", "incomplete"]
