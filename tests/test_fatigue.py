@@ -294,7 +294,8 @@ def test_cli_fatigue_flags_are_checked_before_anything_runs(tmp_path):
 
     for extra, message in [(["--duration", "5"], "--duration) cannot be given with fatigue (--fatigue)"),
                            (["--fatigue-cap-s", "-1"], "--fatigue-cap-s: Input should be greater than 0"),
-                           (["--fatigue-recruitment", "slow"], "--fatigue-recruitment: Input should be 'instant'")]:
+                           (["--fatigue-recruitment", "slow"], "--fatigue-recruitment: Input should be 'instant'"),
+                           (["--no-fatigue-reference", "--fatigue-cap-s", "0"], "--fatigue-cap-s: Input should be")]:
         res = CliRunner().invoke(app, ["sweep", "--motion", "balance", "--group", "hip_abductors", "--fatigue",
                                        "--out", str(tmp_path / "r"), *extra])
         assert res.exit_code == 2 and message in res.output, (extra, res.output)

@@ -115,7 +115,7 @@ def _fatigue_table(fat):
     for _, r in fat.iterrows():
         ttf = f"{r['ttf_mean_s']:.1f}" if r["seeds"] == 1 else f"{r['ttf_mean_s']:.1f} ({r['ttf_min_s']:.1f}-{r['ttf_max_s']:.1f})"
         if r["censored"] == r["seeds"]:
-            ttf = f">{r['cap_s']:.0f}"
+            ttf = f">{r['cap_s']:g}"
         first = f"{r['first_group']} at {r['first_s_mean']:.1f} s" if r["first_group"] else "-"
         most = f"{r['most_group']} ({r['most_mf_mean']:.2f})" if r["most_group"] else "-"
         level = _fmt_level(r["level"]) + ("" if bool(r["monotone"]) else " (non-monotone)")
@@ -125,7 +125,7 @@ def _fatigue_table(fat):
             if int(r["ref_seeds"]) == 0:
                 cells += ["-", "-"]
             else:
-                rt = f">{r['cap_s']:.0f}" if r["ref_censored"] == r["ref_seeds"] else f"{r['ref_ttf_mean_s']:.1f}"
+                rt = f">{r['cap_s']:g}" if r["ref_censored"] == r["ref_seeds"] else f"{r['ref_ttf_mean_s']:.1f}"
                 d = r["fatigue_decides"]
                 verdict = "-" if d is None or d != d else ("yes" if d else "no")
                 cells += [rt, f"{verdict} ({int(r['decides_seeds'])}/{int(r['paired_seeds'])})"]
