@@ -84,7 +84,7 @@ class MuscleWholeBodyLayer(TrackingLayer):
     def __init__(self, reference, character=None, *, omega_legs: float = 12.0, omega_upper: float = 10.0,
                  omega_swing: float = 16.0, com_kp: float = 30.0, com_kd: float = 10.0, orient_kp: float = 100.0,
                  orient_kd: float = 20.0, mu: float = 0.7, w_contact: float = 30.0, w_com: float = 10.0,
-                 w_com_h: float | None = None, w_orient: float = 1.0, w_joint: float = 1.0, w_upper: float = 3.0,
+                 w_com_h: float | None = None, w_com_hop: float = 30.0, w_orient: float = 1.0, w_joint: float = 1.0, w_upper: float = 3.0,
                  w_stance_joint: float = 0.1, contact_kv: float = 20.0, w_swing: float = 10.0,
                  swing_kp: float = 100.0, swing_kd: float = 20.0, w_foot: float = 10.0, foot_kp: float = 200.0,
                  foot_kd: float = 30.0, cop_margin: float = 0.015, w_cop: float = 1.0, w_cop_pitch: float = 0.1,
@@ -92,7 +92,10 @@ class MuscleWholeBodyLayer(TrackingLayer):
                  flat_steps: int = 0, limit_margin: float | None = 0.15, w_limit: float = 30.0,
                  limit_kp: float = 400.0, limit_kd: float = 40.0, corner_height_m: float | str | None = "auto",
                  unload_s: float = 0.2, w_unload: float = 3.0, joint_inertia_weight: bool = False,
-                 qdd_max: float | None = None, **tracking):
+                 qdd_max: float | None = None, flight: bool | None = None, takeoff_margin: float = 1.15,
+                 takeoff_window_s: float = 0.15, push_window_s: float = 0.4, w_flight_foot: float = 10.0,
+                 flight_foot_kp: float = 200.0, flight_foot_kd: float = 25.0, w_hop_upper: float = 0.3, hop_land_s: float = 0.3,
+                 **tracking):
         tracking.setdefault("mass_matrix_every", 1)
         if tracking.get("walking") is None:
             # a looping clip without flight phases; a looping clip's last frame is its first pose again,
@@ -107,22 +110,33 @@ class MuscleWholeBodyLayer(TrackingLayer):
         self.name = f"muscle_whole_body:{reference.name}"
         self.params.update(omega_legs=omega_legs, omega_upper=omega_upper, omega_swing=omega_swing,
                            wb_com_kp=com_kp, wb_com_kd=com_kd, wb_orient_kp=orient_kp, wb_orient_kd=orient_kd,
-                           mu=mu, w_contact=w_contact, w_com=w_com, w_com_h=w_com_h, w_orient=w_orient,
+                           mu=mu, w_contact=w_contact, w_com=w_com, w_com_h=w_com_h, w_com_hop=w_com_hop, w_orient=w_orient,
                            w_joint=w_joint, w_upper=w_upper, w_stance_joint=w_stance_joint, contact_kv=contact_kv,
                            w_swing=w_swing, swing_kp=swing_kp, swing_kd=swing_kd, w_foot=w_foot, foot_kp=foot_kp,
                            foot_kd=foot_kd, cop_margin_wb=cop_margin, w_cop=w_cop, w_cop_pitch=w_cop_pitch,
                            w_am=w_am, am_kd=am_kd, a_com_max=a_com_max, alpha_max=alpha_max,
                            flat_steps=flat_steps, limit_margin=limit_margin, w_limit=w_limit, limit_kp=limit_kp,
                            limit_kd=limit_kd, corner_height_m=corner_height_m, unload_s=unload_s,
-                           w_unload=w_unload, joint_inertia_weight=joint_inertia_weight, qdd_max=qdd_max)
+                           w_unload=w_unload, joint_inertia_weight=joint_inertia_weight, qdd_max=qdd_max,
+                           flight=flight, takeoff_margin=takeoff_margin, takeoff_window_s=takeoff_window_s,
+                           push_window_s=push_window_s, w_flight_foot=w_flight_foot, flight_foot_kp=flight_foot_kp, flight_foot_kd=flight_foot_kd,
+                           w_hop_upper=w_hop_upper, hop_land_s=hop_land_s)
         # settings by the clip's content (walking: a looping clip without flight, the tracking layer's
         # rule): a walk lets the COM fall toward the swing side horizontally (the next step catches
         # it) and lands heel or toe first (only the sole corners near the ground push); a stance
         # clip holds the COM firmly over the support (w_com_h 100: at 10 the balance clip's static
         # one-leg stance drifted off the foot over 1-2 s in 5 of 10 seeds at calibration 1, README)
         walking = bool(self.params["walking"])
+        if flight is None:  # hops: a clip that is not a walk and has frames with neither foot in contact
+            self.params["flight"] = (not walking) and self._has_flight(reference)
         if w_com_h is None:
-            self.params["w_com_h"] = 1.0 if walking else 100.0
+            # hops: 10 (at 100 the stance legs stay straight: a crouch moves the COM horizontally first, and
+            # the jumping jack's push never began, COM 0.87 m where the clip crouches to 0.78 m)
+            self.params["w_com_h"] = 1.0 if walking else (10.0 if self.params["flight"] else 100.0)
+        if self.params["flight"]:
+            # hops: the vertical COM row firmer (30, was 10: the crouch and push then follow the clip,
+            # 0.771/0.802 m where the clip has 0.779/0.802 at 1.1/1.2 s, instead of 0.809/0.845)
+            self.params["w_com"] = w_com_hop
         if corner_height_m == "auto":
             self.params["corner_height_m"] = 0.01 if walking else None
         leg = np.zeros(self.nd, bool)
@@ -137,6 +151,7 @@ class MuscleWholeBodyLayer(TrackingLayer):
         sp = self.spec
         self._foot_links = {sp.bodies[b].index: (s, self.kin.body_index[b]) for s in ("right", "left")
                             for b in self.rig.foot_bodies if b == self.rig.foot[s] or sp.parent_of(b) == self.rig.foot[s]}
+        self._air_until = -1  # the model is in flight up to this clip frame (hops)
         self.bound = False  # set by the coordinator (bind_layer)
         self.problem = None
         self.last_torque = None
@@ -146,6 +161,8 @@ class MuscleWholeBodyLayer(TrackingLayer):
         self._flat_count = {}
         self.problem = None
         self.last_torque = None
+        self._air_until = -1
+        self._hop = None
 
     # ------------------------------------------------------------------------------------------
     def desired_torques(self, p, body, io, state, t_s: float) -> np.ndarray:
@@ -170,6 +187,107 @@ class MuscleWholeBodyLayer(TrackingLayer):
             return u * (soles["right"] + Rh @ (rc - sr)) + (1.0 - u) * (soles["left"] + Rh @ (rc - sl))
         si = 0 if stance[0] == "right" else 1
         return soles[stance[0]] + Rh @ (rc - ref.soles[i, si])
+
+    # --- hops (clips with flight phases only) -------------------------------------------------------
+    def _flight_table(self, ref):
+        """Per flight of the clip, keyed by its first frame: its last frame and its duration (s); and
+        per clip frame in flight, the first frame of its flight."""
+        if getattr(self, "_flight_ref", None) is not ref:
+            air = ~np.asarray(ref.contacts, bool).any(axis=1)
+            end, dur, start = {}, {}, np.full(ref.n, -1)
+            k = 0
+            while k < ref.n:
+                if air[k]:
+                    k1 = k
+                    while k1 + 1 < ref.n and air[k1 + 1]:
+                        k1 += 1
+                    end[k], dur[k] = k1, (k1 - k + 1) / ref.hz
+                    start[k:k1 + 1] = k
+                    k = k1 + 1
+                else:
+                    k += 1
+            self._flight_end, self._flight_dur, self._flight_start, self._flight_ref = end, dur, start, ref
+        return self._flight_end, self._flight_dur
+
+    def _hop_airborne(self, F, v, ref, i) -> bool:
+        """The model's flight: the clip's flight phase, or, within takeoff_window_s before it, as soon as
+        the push is over: the COM rises fast enough for the clip's flight time (v = takeoff_margin
+        g T_f / 2), or it rises at the clip's take-off height above the feet (the legs are extended:
+        pushing on with straight legs only keeps the feet on the ground). Held until the clip lands.
+        Remembers (model take-off frame, the clip's flight start frame) in self._hop."""
+        end, dur = self._flight_table(ref)
+        if i <= self._air_until:
+            return True
+        if not ref.contacts[i].any():
+            f0 = int(self._flight_start[i])
+            self._air_until, self._hop = end[f0], (i, f0)
+            return True
+        nf = int(ref.next_flight[i])
+        if nf < 0 or nf not in dur or (nf - i) > self.params["takeoff_window_s"] * ref.hz:
+            return False
+        vy = float(F.com_jacobian()[1] @ v)
+        soles = self._soles(F)
+        h = float(F.com_total[1] - 0.5 * (soles["right"][1] + soles["left"][1]))
+        if vy > 0.0 and h >= self._hop_h_takeoff(ref, nf) and ref.com_vel[i][1] > 0.0:
+            self._air_until, self._hop = end[nf], (i, nf)
+            return True
+        return False
+
+    def _hop_frame(self, i) -> int:
+        """The clip frame a model in flight follows: the clip's flight start + the steps since the
+        model's take-off, at most the clip's last flight frame."""
+        i_to, f0 = self._hop
+        return min(f0 + (i - i_to), self._flight_end[f0])
+
+    def _hop_v_need(self, ref, nf) -> float:
+        """Take-off vertical COM speed for the clip's flight starting at frame nf, m/s."""
+        return self.params["takeoff_margin"] * GRAVITY * self._flight_table(ref)[1][nf] / 2.0
+
+    @staticmethod
+    def _hop_h_takeoff(ref, nf) -> float:
+        """The clip's COM height above its soles at the last contact frame before the flight at nf, m."""
+        k = max(nf - 1, 0)
+        return float(ref.com[k][1] - 0.5 * (ref.soles[k, 0, 1] + ref.soles[k, 1, 1]))
+
+    def _hop_pushing(self, ref, i) -> bool:
+        """A hop's push: the clip's COM rising within push_window_s before its next flight."""
+        nf = int(ref.next_flight[i])
+        return 0 <= nf - i <= self.params["push_window_s"] * ref.hz and ref.com_vel[i][1] > 0.0
+
+    def _hop_push_acc(self, ref, i, h, vy, a_y) -> float:
+        """A hop's push (the clip's COM rising before a flight): at least the constant vertical COM
+        acceleration that reaches the take-off speed v = takeoff_margin g T_f / 2 (T_f the clip's flight)
+        at the clip's take-off height above the support (h, the actual COM height above it, m)."""
+        end, dur = self._flight_table(ref)
+        nf = int(ref.next_flight[i])
+        if nf < 0 or nf not in dur or (nf - i) > self.params["push_window_s"] * ref.hz or ref.com_vel[i][1] <= 0.0:
+            return a_y
+        v_need = self._hop_v_need(ref, nf)
+        h_to = self._hop_h_takeoff(ref, nf)
+        return (v_need ** 2 - max(vy, 0.0) ** 2) / (2.0 * max(h_to - h, 0.02))
+
+    def _flight_feet(self, add, F, v, ref, i, stance, c_ref, Rh, air) -> None:
+        """Feet without support in a hop's flight or landing (not yet touching where the clip has
+        contact). In the model's flight each sole follows the clip's flight from its take-off on (the
+        clip's frame f0 + steps since the model's take-off, to the clip's last flight frame): its
+        height above the ground as the clip's (the feet leave the ground however early the push ended)
+        and its horizontal place relative to the COM as the clip's. Landing: the clip's sole relative to
+        the COM, vertically too (the legs reach for the ground)."""
+        pr = self.params
+        c = F.com_total
+        cv = F.com_jacobian() @ v
+        soles = self._soles(F)
+        j = self._hop_frame(i) if air else i
+        for si, sw in enumerate(("right", "left")):
+            if sw in stance or (stance and not c_ref[si]):  # supported, or a swing row of the stance block
+                continue
+            Js = F.point_jacobian(self.foot_body[sw], soles[sw])
+            p_des = c + Rh @ (ref.soles[j, si] - ref.com[j])
+            v_des = cv + Rh @ (self._sole_vel[j, si] - ref.com_vel[j])
+            if air:
+                p_des[1], v_des[1] = ref.soles[j, si, 1], self._sole_vel[j, si, 1]
+            a_ft = pr["flight_foot_kp"] * (p_des - soles[sw]) + pr["flight_foot_kd"] * (v_des - Js @ v)
+            add(Js, None, a_ft, pr["w_flight_foot"], "flight_" + sw)
 
     def _build(self, p, body, state, t_s: float) -> dict:
         ref = self._ensure_ref()
@@ -227,6 +345,9 @@ class MuscleWholeBodyLayer(TrackingLayer):
             corners += list(pts)
             bodies += pb
             counts.append(len(pts))
+        air = self.params["flight"] and self._hop_airborne(F, v, ref, i)
+        if air:  # hops, from take-off to the clip's touch-down: no support in the model, whatever touches
+            stance, corners, bodies, flat_feet, counts = [], [], [], [], []
         nc = len(corners)
         nb = 4 * nc
         Jcs = [F.point_jacobian(b, pt) for b, pt in zip(bodies, corners)]
@@ -234,10 +355,11 @@ class MuscleWholeBodyLayer(TrackingLayer):
         for k, J in enumerate(Jcs):
             JV[:, 4 * k:4 * k + 4] = J.T @ self._V
         # --- joint PD targets -------------------------------------------------------------------
-        qr_sph = ref.q_sph[i].copy()
+        ij = self._hop_frame(i) if air else i  # a hop's flight: the clip's flight from the model's take-off on
+        qr_sph = ref.q_sph[ij].copy()
         if stance:
             qr_sph = self._flat_stance_feet(F, qr_sph, stance)
-        q_rev, qdd_j = joint_pd_accelerations(self, kin, state, ref, i, qr_sph, qd, stance, pr)
+        q_rev, qdd_j = joint_pd_accelerations(self, kin, state, ref, ij, qr_sph, qd, stance, pr)
         M = F.mass_matrix()
         # --- rows ---------------------------------------------------------------------------------
         rows_q, rows_b, rhs, labels = [], [], [], []
@@ -261,6 +383,8 @@ class MuscleWholeBodyLayer(TrackingLayer):
             a_ff = Rh @ ref.com_acc[i]
             a_com = a_ff + pr["wb_com_kp"] * (c_tgt - c) + pr["wb_com_kd"] * (Rh @ ref.com_vel[i] - cv)
             a_com = _clip_norm(a_com - a_ff, pr["a_com_max"]) + a_ff
+            if pr["flight"]:
+                a_com[1] = self._hop_push_acc(ref, i, float(c[1] - sup_act[1]), float(cv[1]), a_com[1])
             # support points do not slide
             for J in Jcs:
                 add(J, None, -pr["contact_kv"] * (J @ v), pr["w_contact"], "contact")
@@ -295,6 +419,8 @@ class MuscleWholeBodyLayer(TrackingLayer):
                 for sd, npts in zip(stance, counts):
                     left_steps = self._lift[i, sides[sd]]
                     u = 1.0 - left_steps / max(pr["unload_s"] * ref.hz, 1.0)
+                    if pr["flight"] and i + left_steps == ref.next_flight[i]:
+                        u = 0.0  # a hop's take-off: both feet push to the end (the flight rule takes over)
                     if u > 0.0:
                         Fy = np.zeros((1, nb))
                         for k in range(k0, k0 + npts):
@@ -342,11 +468,19 @@ class MuscleWholeBodyLayer(TrackingLayer):
             Ao = np.zeros((3, nv))
             Ao[:, 3:6] = np.eye(3)
             add(Ao, None, alpha, pr["w_orient"], "pelvis")
+        if pr["flight"]:
+            self._flight_feet(add, F, v, ref, i, stance, c_ref, Rh, air)
         Aj = np.zeros((nd, nv))
         Aj[:, 6:] = np.eye(nd)
         wj = np.where(self._is_leg, pr["w_joint"], pr["w_upper"])
         for sd in stance:
             wj[self.leg_dofs[sd]] *= pr["w_stance_joint"]
+        if pr["flight"] and (air or self._hop_pushing(ref, i) or
+                             (self._air_until >= 0 and i - self._air_until <= pr["hop_land_s"] * ref.hz)):
+            # a hop's push and flight: the arms' and trunk's PD rows lighter (w_upper 3 -> 0.3). At 3 the
+            # deltoids saturate raising the arms during the push, stay active into the flight (activation
+            # dynamics), and the arms' upward acceleration keeps the feet pressed on the ground: no flight
+            wj[~self._is_leg] = pr["w_hop_upper"]
         if pr["qdd_max"] is not None:  # a bounded PD demand: an error a joint's muscles cannot correct asks a bounded effort
             qdd_j = np.clip(qdd_j, -pr["qdd_max"], pr["qdd_max"])
         if pr["joint_inertia_weight"]:
@@ -360,6 +494,7 @@ class MuscleWholeBodyLayer(TrackingLayer):
             row[0, 6 + dof] = 1.0
             add(row, None, np.array([qdd_lim]), pr["w_limit"], "limit")
         h = self._bias(p, body, state, v)
-        self.last = dict(stance=stance, flat=flat_feet, com=c, com_vel=cv, com_tgt=c_tgt, a_com=a_com, n_contacts=nc)
+        self.last = dict(stance=stance, flat=flat_feet, com=c, com_vel=cv, com_tgt=c_tgt, a_com=a_com, n_contacts=nc,
+                         air=bool(air), touching=touching)
         return dict(M=M, h=h, JV=JV, Tq=np.vstack(rows_q), Ub=np.vstack(rows_b), r=np.concatenate(rhs),
                     nb=nb, nc=nc, V=self._V, labels=labels)
