@@ -130,3 +130,31 @@ def test_balance_clip_at_calibration_1_with_activation_dynamics():
     ok = [sim_module.run_episode(_config(None, seed=s, activation_dynamics="first_order"), traces=False).success
           for s in range(4)]
     assert sum(ok) >= 2, ok
+
+
+def test_hop_settings_only_for_clips_with_flight(character):
+    """The hop code paths (model flight, push, lighter arm rows) are switched on by the clip's content
+    only: the jumping jack has frames with neither foot in contact; balance and the walk (a looping clip,
+    its last frame excepted) do not, and keep their settings (w_com 10, w_com_h 100 / 1)."""
+    from deficit.control.registry import make_layer
+
+    lay = {m: make_layer("muscle_whole_body", m, {}, character=character) for m in ("jumping_jack", "balance", "walk")}
+    assert lay["jumping_jack"].params["flight"] and not lay["balance"].params["flight"] and not lay["walk"].params["flight"]
+    assert (lay["balance"].params["w_com"], lay["balance"].params["w_com_h"]) == (10.0, 100.0)
+    assert (lay["walk"].params["w_com"], lay["walk"].params["w_com_h"]) == (10.0, 1.0)
+    assert (lay["jumping_jack"].params["w_com"], lay["jumping_jack"].params["w_com_h"]) == (30.0, 10.0)
+
+
+@pytest.mark.slow
+def test_jumping_jack_first_hop_leaves_the_ground_with_activation_dynamics():
+    """Issue 16's setting (calibration 1, first-order activation dynamics), the jumping jack's first
+    2 s (one flight of the clip, 0.133 s from 1.346 s): both feet leave the ground (PyBullet contact
+    points, the episode's flight counter: >= MIN_FLIGHT_S without foot contact) and the character has
+    not fallen. Measured seeds 0-2: flights 0.113 / 0.071 / 0.083 s, take-off 0.71 m/s (README
+    "muscle_whole_body hops"); the whole clip is not survived yet (falls at 2.0-3.9 s)."""
+    r = sim_module.run_episode(EpisodeConfig(motion="jumping_jack", seed=0, duration_s=2.0,
+                                             options={**PAIR, "f0_scale": 1.0 / CAL,
+                                                      "activation_dynamics": "first_order"}), traces=False)
+    assert r.reference_flights == 1
+    assert r.flights >= 1, (r.flights, r.fall_reason, r.fall_time_s)
+    assert r.survived, (r.fall_reason, r.fall_time_s)

@@ -36,6 +36,13 @@ Settings depend only on the clip's content: walking (a looping clip without flig
 the COM gently horizontally and lets only the sole corners near the ground push; stance clips hold
 the COM firmly.
 
+Hops (clips with flight phases only; the methods _hop_* and _flight_*): a constant-acceleration push to
+the clip's flight-time take-off speed, the model in flight from the push's end to the clip's touch-down
+(no support rows; soles and joints follow the clip's flight from the model's take-off on), no
+unloading before a two-foot take-off, lighter arm rows in push, flight and landing (README
+"muscle_whole_body hops": the first hop of the jumping jack leaves the ground at calibration 1 with
+activation dynamics; later ones do not yet).
+
 Measured on the issue-15 anatomy (calibration 1 = f0_scale 1/3 of the file's 3.0, first-order activation
 dynamics 10/40 ms, 2026-12-17): the balance clip succeeds in 7 of 10 seeds on the current muscle file
 (seeds 1 and 6 fail at 8.5 s, shifting back onto both feet) and in 9 of 10 on the file before the
