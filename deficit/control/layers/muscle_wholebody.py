@@ -217,11 +217,10 @@ class MuscleWholeBodyLayer(TrackingLayer):
         return self._flight_end, self._flight_dur
 
     def _hop_airborne(self, F, v, ref, i) -> bool:
-        """The model's flight: the clip's flight phase, or, within takeoff_window_s before it, as soon as
-        the push is over: the COM rises fast enough for the clip's flight time (v = takeoff_margin
-        g T_f / 2), or it rises at the clip's take-off height above the feet (the legs are extended:
-        pushing on with straight legs only keeps the feet on the ground). Held until the clip lands.
-        Remembers (model take-off frame, the clip's flight start frame) in self._hop."""
+        """The model's flight: the clip's flight phase, or, within takeoff_window_s before it while the
+        clip's COM rises, as soon as the COM rises at the clip's take-off height above the feet (the legs
+        are extended: pushing on with straight legs only keeps the feet on the ground). Held until the
+        clip lands. Remembers (model take-off frame, the clip's flight start frame) in self._hop."""
         end, dur = self._flight_table(ref)
         if i <= self._air_until:
             return True
@@ -262,9 +261,10 @@ class MuscleWholeBodyLayer(TrackingLayer):
         return 0 <= nf - i <= self.params["push_window_s"] * ref.hz and ref.com_vel[i][1] > 0.0
 
     def _hop_push_acc(self, ref, i, h, vy, a_y) -> float:
-        """A hop's push (the clip's COM rising before a flight): at least the constant vertical COM
-        acceleration that reaches the take-off speed v = takeoff_margin g T_f / 2 (T_f the clip's flight)
-        at the clip's take-off height above the support (h, the actual COM height above it, m)."""
+        """A hop's push (the clip's COM rising within push_window_s before a flight): the constant vertical
+        COM acceleration that reaches the take-off speed v = takeoff_margin g T_f / 2 (T_f the clip's
+        flight) at the clip's take-off height above the support (h: the actual COM height above it, m);
+        elsewhere a_y (the clip's, PD)."""
         end, dur = self._flight_table(ref)
         nf = int(ref.next_flight[i])
         if nf < 0 or nf not in dur or (nf - i) > self.params["push_window_s"] * ref.hz or ref.com_vel[i][1] <= 0.0:
