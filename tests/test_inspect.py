@@ -49,9 +49,10 @@ def _at(check, name, angle_deg):
 # UNVERIFIED estimates). Rajagopal's own model in OpenSim shows the same pattern (hip extension and
 # plantarflexion strong relative to the rest: README), so these are the literature's distribution of force.
 CAPACITY_XFAIL = {
-    "hip_extension": "2.55 N·m/kg at hip 0°, 1.42 x published 1.8",
-    "hip_internal_rotation": "1.04 N·m/kg seated, 1.39 x published 0.75",
-    "hip_external_rotation": "0.43 N·m/kg seated, 0.61 x published 0.70 (Rajagopal 2016 has no deep external rotators)",
+    "hip_extension": "2.57 N·m/kg at hip 0°, 1.43 x published 1.8",
+    "hip_internal_rotation": "1.21 N·m/kg seated, 1.61 x published 0.75 (1.04 before gluteus maximus took Rajagopal's paths)",
+    "hip_external_rotation": "0.27 N·m/kg seated, 0.38 x published 0.70 (Rajagopal 2016 has no deep external rotators; "
+                             "its gluteus maximus, whose paths ours take, rotates internally at 90° flexion; 0.43 before)",
     "ankle_plantarflexion": "2.93 N·m/kg at neutral, 2.09 x published 1.4",
     "shoulder_abduction": "1.94 N·m/kg at 45°, 2.42 x published 0.8 (scapular proxies on the humerus count)",
     "shoulder_flexion": "1.91 N·m/kg at 45°, 2.12 x published 0.9 (the wrapped deltoid middle flexes there)",
@@ -79,14 +80,16 @@ def test_capacity_per_kg_within_35_percent_of_published(check, name):
     assert abs(ours / pub - 1) <= CAPACITY_TOLERANCE, f"{name}: {ours:.2f} N·m/kg vs published {pub} ({ours / pub:.2f}x)"
 
 
-@xfail("seated internal / external rotation 1.04 / 0.43 N·m/kg = 2.45 (Rajagopal 2016 itself: 2.49 / 0.12)")
+@xfail("seated internal / external rotation 1.21 / 0.27 N·m/kg = 4.53 (2.45 before gluteus maximus took Rajagopal's "
+       "paths; Rajagopal 2016 itself: 2.49 / 0.12)")
 def test_hip_rotation_ratio_at_the_published_posture(check):
     """Seated, hip 90° flexed (the test posture of ACTIONS)."""
     r = check["capacity_nm_per_kg"]["hip_internal_rotation"] / check["capacity_nm_per_kg"]["hip_external_rotation"]
     assert 0.6 <= r <= 1.6, r
 
 
-@xfail("hip internal / external rotation at hip 0° (rest) 16.5 / 125.4 N·m = 0.13 (Rajagopal 2016 itself: 0.26)")
+@xfail("hip internal / external rotation at hip 0° (rest) 28.7 / 146.0 N·m at calibration 3 = 0.20 (0.13 before gluteus "
+       "maximus and adductor longus took Rajagopal's paths; Rajagopal 2016 itself: 0.26)")
 def test_hip_rotation_ratio_at_hip_neutral(character, layer):
     ir = joint_capacity_n_m(character, layer, "right_hip.y", +1, {})
     er = joint_capacity_n_m(character, layer, "right_hip.y", -1, {})
@@ -111,7 +114,7 @@ def test_plantarflexion_at_20_deg_pf_at_most_80_percent_of_neutral(check):
     assert _at(check, "ankle_plantarflexion", -20.0) <= 0.80 * _at(check, "ankle_plantarflexion", 0.0)
 
 
-@xfail("hip abduction at 30° 1.32 = 87% of 0° 1.53 N·m/kg (Rajagopal 2016 geometry, rigid tendon: 3.56 / 3.64 = 98%)")
+@xfail("hip abduction at 30° 1.29 = 85% of 0° 1.52 N·m/kg (Rajagopal 2016 geometry, rigid tendon: 3.56 / 3.64 = 98%)")
 def test_hip_abduction_at_30_deg_at_most_80_percent_of_0_deg(check):
     assert _at(check, "hip_abduction", 30.0) <= 0.80 * _at(check, "hip_abduction", 0.0)
 

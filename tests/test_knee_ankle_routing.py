@@ -16,6 +16,7 @@ from deficit.skeleton.kinematics import forward_kinematics, rest_pose
 
 from _helpers import frames, random_pose
 from test_muscles import _fd_moment_arms
+from test_hip_routing import WRAPPED as HIP_WRAPPED
 from test_shoulder_routing import WRAPPED as SHOULDER_WRAPPED, _wrap_engaged
 
 QUADRICEPS = ("rectus_femoris", "vastus_medialis_proximal", "vastus_medialis_distal", "vastus_lateralis_proximal",
@@ -69,7 +70,7 @@ def _engaged(layer, pos, rot, wraps):
 # ------------------------------------------------------------------ the quadriceps over deep knee flexion
 def test_the_wrapped_muscles(character, layer):
     names = {character.muscle_names[m] for m in layer.wrap_muscle}
-    assert names == {f"{m}_{s}" for m in SHOULDER_WRAPPED + QUADRICEPS for s in "rl"}
+    assert names == {f"{m}_{s}" for m in SHOULDER_WRAPPED + QUADRICEPS + HIP_WRAPPED for s in "rl"}
 
 
 @pytest.mark.parametrize("group", sorted(RAJAGOPAL_KNEE_CM))

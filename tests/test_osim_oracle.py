@@ -11,26 +11,27 @@ OpenSim-side reference values:
     to 12 %.
   - Rajagopal2016.osim (read as XML here): 80 muscles, total mass 75.337 kg.
 The comparison's acceptance (moment arms within 30 %, capacity per kg within 35 %, same sign) is
-met everywhere but hip external rotation and dorsiflexion in plantarflexion (measured: 48/48 moment
-arms, 39/44 capacities, no sign flip; before the quadriceps' condyle wrap of issue 15: 46/48 and 38/44).
-That test is xfail(strict): it fails the day the model passes, to be turned into a plain test; the rows
-that pass are held by test_humanoid_matches_rajagopal_except_the_known_gaps.
+met everywhere but hip external rotation at -20° rotation and dorsiflexion in plantarflexion (measured:
+48/48 moment arms, 41/44 capacities, no sign flip; 39/44 before gluteus maximus, piriformis and adductor
+longus took Rajagopal's paths, 38/44 before the quadriceps' condyle wrap of issue 15). That test is
+xfail(strict): it fails the day the model passes, to be turned into a plain test; the rows that pass are
+held by test_humanoid_matches_rajagopal_except_the_known_gaps.
 
 Dorsiflexion at -30 / -15° (+48 / +41 %) is our routing: the toe extensors' single via point 4 cm above
 the ankle (deficit/assets/humanoid_muscles.yaml, "Known gap"; tests/test_knee_ankle_routing.py). Routed
 under the extensor retinacula at Rajagopal's points it came to +15 / +14 % (branch h15o, commit e8391e0),
 but 4 of 10 healthy balance episodes fell, so that routing is not shipped.
 
-Hip external rotation (+107 / +68 / +45 % at -20 / 0 / +20° rotation) is partly a reference gap, not all
-of it: Rajagopal has no gemelli/obturator internus or quadratus femoris, which people have (Delp et al.
-1990's forces here, 109 + 381 N) and which give 0.30 / 0.25 / 0.21 N·m/kg of ours (pectineus, also
-Delp's, 0.03). Like for like (the humanoid's units taken from Rajagopal only, `rel_diff_rajagopal_units`)
-it is still +58 / +35 / +22 %:
-our gluteus maximus middle and superior units have 4.7 / 3.3 cm of external rotation moment arm at
-neutral against Rajagopal's 2.2 / 2.2 cm (glmax2/glmax1, scaled), and adductor longus rotates
-externally (0.8 cm) where Rajagopal's rotates internally (0.5 cm). Delp et al. 1999 (J Biomech 32:493,
-cadavers, abstract) found "the gluteus maximus ... a large capacity for external rotation", but gives
-no number we could read to settle which is nearer people; so the check is not relaxed for the gap.
+Hip external rotation: with the hand-placed paths it was +107 / +68 / +45 % at -20 / 0 / +20° rotation
+(+58 / +35 / +22 % like for like, from gluteus maximus middle/superior's 4.7 / 3.3 cm of external rotation
+moment arm at neutral against Rajagopal's 2.2 / 2.2 cm and an externally rotating adductor longus).
+Gluteus maximus (glmax1-3), piriformis and adductor longus now take Rajagopal's path points and wrap
+cylinders (scaled, humanoid_muscles.yaml): like for like -2 / -1 / +2 %, every one of those units within
+0.1 cm of Rajagopal's moment arm. What is left, +46 / +31 / +25 %, is the reference gap alone: Rajagopal
+has no gemelli/obturator internus or quadratus femoris, which people have (Delp et al. 1990's forces
+here, 109 + 381 N) and which give 0.30 / 0.25 / 0.21 N·m/kg of ours (pectineus, also Delp's, 0.03).
+At -20° that is more than the 35 % allows, so that row stays in the strict xfail; the check is not
+relaxed for the gap.
 """
 import os
 from pathlib import Path
@@ -102,11 +103,10 @@ def test_the_comparison_covers_every_action_and_group(comparison):
     assert comparison["humanoid_mass_kg"] == pytest.approx(45.0, abs=0.01)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 15: 48/48 moment arms and 39/44 capacities within the acceptance, no "
-                   "sign flip; off: hip external rotation +107/+68/+45 % at -20/0/+20 deg (+58/+35/+22 % with "
-                   "Rajagopal's muscles only: gluteus maximus external rotation moment arms about 2x Rajagopal's; "
-                   "the rest is the deep rotators Rajagopal lacks, see the module docstring), dorsiflexion at "
-                   "-30/-15 deg +48/+41 % (the toe extensors' via point)")
+@pytest.mark.xfail(strict=True, reason="issue 15: 48/48 moment arms and 41/44 capacities within the acceptance, no "
+                   "sign flip; off: hip external rotation at -20 deg +46 % (-2 % with Rajagopal's muscles only: the "
+                   "deep rotators Rajagopal lacks, see the module docstring), dorsiflexion at -30/-15 deg +48/+41 % "
+                   "(the toe extensors' via point)")
 def test_humanoid_matches_rajagopal_within_the_acceptance(comparison):
     from deficit.osim.oracle import format_table
 
@@ -119,16 +119,48 @@ def test_humanoid_matches_rajagopal_within_the_acceptance(comparison):
 
 def test_humanoid_matches_rajagopal_except_the_known_gaps(comparison):
     """Every group moment arm (hip, knee 0-120°, ankle -30..+20°) and every capacity but hip external rotation
-    and dorsiflexion at -30 / -15° within the acceptance: the knee extensors at 120° included (-18 % moment
-    arm and capacity with the condyle wrap; -58 / -57 % before)."""
-    gap = {("external rotation", d) for d in (-20, 0, 20)} | {("dorsiflexion", -30), ("dorsiflexion", -15)}
+    at -20° and dorsiflexion at -30 / -15° within the acceptance: the knee extensors at 120° included (-18 %
+    moment arm and capacity with the condyle wrap; -58 / -57 % before), hip external rotation at 0 / +20°
+    (+31 / +25 %; +68 / +45 % before gluteus maximus, piriformis and adductor longus took Rajagopal's paths)."""
+    gap = {("external rotation", -20), ("dorsiflexion", -30), ("dorsiflexion", -15)}
     rows = comparison["moment_arms"] + [c for c in comparison["capacity"] if (c["direction"], c["angle_deg"]) not in gap]
-    assert len(rows) == 48 + 39
+    assert len(rows) == 48 + 41
     bad = [m for m in rows if not m["ok"]]
     assert not bad, bad
     er = [c for c in comparison["capacity"] if c["direction"] == "external rotation"]
     # the part of the gap that is Rajagopal's (the deep rotators it lacks) is what the two columns differ by
     assert all(abs(c["humanoid_rajagopal_units_nm_per_kg"]) < abs(c["humanoid_nm_per_kg"]) for c in er)
+    # like for like, hip external rotation is Rajagopal's (measured -2 / -1 / +2 %; +58 / +35 / +22 % before)
+    assert all(abs(c["rel_diff_rajagopal_units"]) <= 0.10 for c in er), [c["rel_diff_rajagopal_units"] for c in er]
+
+
+# humanoid unit -> the Rajagopal muscle whose path points and wraps it takes (humanoid_muscles.yaml)
+RAJAGOPAL_PATHS = {"gluteus_maximus_superior_r": "glmax1_r", "gluteus_maximus_middle_r": "glmax2_r",
+                   "gluteus_maximus_inferior_r": "glmax3_r", "piriformis_r": "piri_r", "adductor_longus_r": "addlong_r"}
+
+
+def test_hip_units_on_rajagopal_paths_have_its_moment_arms(raj):
+    """Those units' moment arms about hip flexion, adduction and rotation over the oracle's grids equal
+    Rajagopal's (x LENGTH_RATIO) to 0.15 cm (measured: at most 0.08 cm, adductor longus in rotation, where its
+    femoral-shaft cylinder is approximated). Before: gluteus maximus middle 4.72 cm of external rotation at
+    neutral against 2.16, adductor longus an external rotator (-0.84 cm against +0.48)."""
+    from deficit.osim.oracle import ACTIONS, DEG, LENGTH_RATIO, Humanoid
+
+    hu = Humanoid()
+    idx = [hu.names.index(n) for n in RAJAGOPAL_PATHS]
+    worst = 0.0
+    for action in ("hip_flexion", "hip_adduction", "hip_rotation"):
+        coord, dof, sign, grid, _ = ACTIONS[action]
+        for deg in grid:
+            r_os = raj.moment_arms(coord, deg * DEG, list(RAJAGOPAL_PATHS.values()))
+            r_hu = hu.moment_arms(dof, sign, deg * DEG)[idx]
+            for (unit, os_name), r in zip(RAJAGOPAL_PATHS.items(), r_hu):
+                d = abs(r - LENGTH_RATIO * r_os[os_name])
+                worst = max(worst, d)
+                assert d <= 0.0015, (unit, action, deg, r, LENGTH_RATIO * r_os[os_name])
+    assert worst > 0.0  # a real comparison, not two copies of one number
+    # adductor longus rotates the hip internally, as Rajagopal's does (the femoral shaft bows forward)
+    assert hu.moment_arms("right_hip.y", +1, 0.0)[hu.names.index("adductor_longus_r")] > 0.003
 
 
 def test_validate_muscles_cli_json():

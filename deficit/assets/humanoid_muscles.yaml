@@ -254,15 +254,29 @@ landmarks:
 
 muscles:
   # ======================= hip (pelvis -> thigh)
+  # Gluteus maximus, piriformis and adductor longus follow Rajagopal et al. 2016's paths (issue 15 / 14 §3, hip
+  # rotation): every point is the model's path point (glmax1-3_r P1-P4, piri_r P1-P3, addlong_r P1-P2) taken
+  # relative to its hip centre, x 1.034 (leg length 0.831 / 0.804 m, deficit/osim/oracle.py LENGTH_RATIO), put at
+  # our hip centre; the pelvis-fixed via points behind the hip and the femur points are kept on their bodies
+  # (`blend: false`), and the cylinders are Rajagopal's Gmax1-3_at_pelvis_r (on the pelvis, radius 4 cm) and
+  # AL_at_femshaft_r (the femoral shaft, 2 cm), scaled the same way, with the side the path takes there (posterior;
+  # medial for the shaft). Why: our earlier hand-placed paths ran straight from a medial sacral origin to the
+  # back of the trochanter, so gluteus maximus middle/superior had 4.7 / 3.3 cm of external rotation moment arm at
+  # neutral against Rajagopal's 2.2 / 2.2 (hip external rotation capacity +58 / +35 / +22 % at rotation
+  # -20 / 0 / +20° like for like), and adductor longus inserted 3.7 cm behind Rajagopal's point: behind the femur's
+  # long axis, an external rotator. Our femur is a straight capsule under the hip centre; the real shaft bows
+  # forward, so the linea aspera lies in front of the hip-knee axis and adductor longus rotates internally (as in
+  # Rajagopal: 0.5 cm). Measured now (`deficit validate muscles`): every one of these units within 0.1 cm of
+  # Rajagopal's moment arms about hip flexion -20..60°, adduction -20..10°, rotation -20..20° and seated (hip 90°).
   - {name: gluteus_maximus_superior, groups: [gluteus_maximus, hip_extensors], f0_n: 983.78, source: "Rajagopal et al. 2016: glmax1_r 983.8 N",
      arch: {model: rajagopal2016, from: [glmax1_r], share: 1, l_opt_m: 0.1470, l_ts_m: 0.0488, pennation_deg: 20.3, l_mt_ref_m: 0.1915},
-     path: [{at: iliac_crest_posterior, offset: [-0.025, -0.025, -0.012]}, {at: gt_posterior, offset: [-0.037, 0.014, -0.011]}, {at: gluteal_tuberosity, offset: [-0.025, -0.011, 0.009]}]}
+     path: [{body: root, pos: [-0.0691, 0.1168, 0.0632]}, {body: root, pos: [-0.0718, 0.0561, 0.0855], blend: false}, {body: right_hip, pos: [-0.0459, -0.0337, 0.0312], blend: false}, {body: right_hip, pos: [-0.0286, -0.0585, 0.0486]}], wrap: {segment: 1, body: root, pos: [-0.0214, -0.0212, 0.0681], axis: [0.435, 0.508, 0.743], radius: 0.0413, side: [-1, 0, 0]}}
   - {name: gluteus_maximus_middle, groups: [gluteus_maximus, hip_extensors], f0_n: 1406.05, source: "Rajagopal et al. 2016: glmax2_r 1406.0 N",
      arch: {model: rajagopal2016, from: [glmax2_r], share: 1, l_opt_m: 0.1570, l_ts_m: 0.0679, pennation_deg: 21.0, l_mt_ref_m: 0.2184},
-     path: [{at: sacrum, offset: [-0.020, 0.025, 0.011]}, {at: gt_posterior, offset: [-0.033, -0.022, -0.026]}, {at: gluteal_tuberosity, offset: [-0.025, -0.004, -0.002]}]}
+     path: [{body: root, pos: [-0.0780, 0.0901, 0.0528]}, {body: root, pos: [-0.0807, 0.0182, 0.0891], blend: false}, {body: right_hip, pos: [-0.0465, -0.0604, 0.0260], blend: false}, {body: right_hip, pos: [-0.0161, -0.1050, 0.0433]}], wrap: {segment: 1, body: root, pos: [-0.0245, -0.0047, 0.0753], axis: [0.380, 0.630, 0.677], radius: 0.0413, side: [-1, 0, 0]}}
   - {name: gluteus_maximus_inferior, groups: [gluteus_maximus, hip_extensors], f0_n: 947.75, source: "Rajagopal et al. 2016: glmax3_r 947.8 N",
      arch: {model: rajagopal2016, from: [glmax3_r], share: 1, l_opt_m: 0.1670, l_ts_m: 0.0697, pennation_deg: 21.9, l_mt_ref_m: 0.2189},
-     path: [{at: coccyx, offset: [-0.020, 0.025, -0.007]}, {at: ischial_tuberosity, offset: [-0.012, -0.003, 0.005]}, {at: gluteal_tuberosity, offset: [0.017, -0.055, 0.005]}]}
+     path: [{body: root, pos: [-0.0762, 0.0269, 0.0143]}, {body: root, pos: [-0.0734, -0.0494, 0.0500], blend: false}, {body: right_hip, pos: [-0.0290, -0.1163, 0.0097], blend: false}, {body: right_hip, pos: [-0.0062, -0.1467, 0.0425]}], wrap: {segment: 1, body: root, pos: [-0.0276, -0.0098, 0.0753], axis: [0.0, 0.100, 0.995], radius: 0.0413, side: [-1, -2, 0]}}
   - {name: gluteus_medius_anterior, groups: [gluteus_medius, hip_abductors], f0_n: 1093.47, source: "Rajagopal et al. 2016: glmed1_r 1093.5 N",
      arch: {model: rajagopal2016, from: [glmed1_r], share: 1, l_opt_m: 0.0730, l_ts_m: 0.0558, pennation_deg: 18.1, l_mt_ref_m: 0.1205},
      path: [{at: iliac_crest_anterior, offset: [0.002, 0.005, -0.023]}, {at: greater_trochanter, offset: [0.022, 0.041, -0.008]}]}
@@ -310,7 +324,7 @@ muscles:
      path: [{at: aiis, offset: [-0.006, -0.007, 0.008]}, {at: femur_anterior_proximal, offset: [0.0, 0.010, -0.008]}, {at: femur_anterior_distal, offset: [-0.005, -0.020, 0.010]}, {at: patella, offset: [-0.005, 0.002, 0.008], blend: false}, tibial_tuberosity], wrap: {segment: 2, body: right_hip, pos: [0.0, -0.421546, 0.0], axis: [0, 0, 1], radius: 0.026, side: [1, 0, 0]}}
   - {name: adductor_longus, groups: [hip_adductors], f0_n: 916.80, source: "Rajagopal et al. 2016: addlong_r 916.8 N",
      arch: {model: rajagopal2016, from: [addlong_r], share: 1, l_opt_m: 0.1082, l_ts_m: 0.1318, pennation_deg: 7.9, l_mt_ref_m: 0.2440},
-     path: [pubic_tubercle, linea_aspera_mid]}
+     path: [{body: root, pos: [0.0503, -0.0108, 0.0245]}, {body: right_hip, pos: [0.0116, -0.2474, 0.0164]}], wrap: {segment: 0, body: right_hip, pos: [0.0318, -0.2398, 0.0156], axis: [0.136, -0.970, -0.203], radius: 0.0208, side: [0, 0, -1]}}
   - {name: adductor_brevis, groups: [hip_adductors], f0_n: 625.82, source: "Rajagopal et al. 2016: addbrev_r 625.8 N",
      arch: {model: rajagopal2016, from: [addbrev_r], share: 1, l_opt_m: 0.1031, l_ts_m: 0.0355, pennation_deg: 6.6, l_mt_ref_m: 0.1402},
      path: [{at: inferior_pubic_ramus, offset: [0.025, 0.026, -0.025]}, {at: linea_aspera_proximal, offset: [0.019, 0.020, 0.021]}]}
@@ -330,7 +344,7 @@ muscles:
      path: [superior_pubic_ramus, {at: lesser_trochanter, offset: [0.005, -0.025, 0.0]}]}
   - {name: piriformis, groups: [hip_external_rotators], f0_n: 1029.79, source: "Rajagopal et al. 2016: piri_r 1029.8 N",
      arch: {model: rajagopal2016, from: [piri_r], share: 1, l_opt_m: 0.0260, l_ts_m: 0.1149, pennation_deg: 10.0, l_mt_ref_m: 0.1381},
-     path: [{at: sacrum, offset: [0.020, 0.020, 0.010]}, {at: gt_posterior, offset: [0.014, 0.017, -0.008]}]}
+     path: [{body: root, pos: [-0.0471, 0.0744, 0.0190]}, {body: root, pos: [-0.0473, 0.0494, 0.0680], blend: false}, {body: right_hip, pos: [-0.0153, -0.0037, 0.0452]}]}
   - {name: gemelli_obturator_internus, groups: [hip_external_rotators], f0_n: 109.0, source: "Delp et al. 1990 (gem)",
      path: [{at: ischial_tuberosity, offset: [0.0, 0.035, 0.0]}, gt_posterior]}
   - {name: quadratus_femoris, groups: [hip_external_rotators], f0_n: 381.0, source: "Delp et al. 1990",
