@@ -228,18 +228,20 @@ def test_sweep_capacity_source_clip_matches_motion_capacity(tmp_path, humanoid):
     from deficit.experiments.clip_capacity import clip_capacity, clip_motion
 
     out = tmp_path / "sweep"
-    r = CliRunner().invoke(app, ["sweep", "--motion", "walk", "--group", "gluteus_medius", "--levels", "1,0.6,0.4",
+    r = CliRunner().invoke(app, ["sweep", "--motion", "walk", "--group", "gluteus_medius", "--levels", "1,0.4,0.2",
                                  "--criterion", "capacity", "--capacity-source", "clip", "--out", str(out), "--json"])
     assert r.exit_code == 0, r.output
     cap = pd.read_csv(out / "capacity.csv").sort_values("level", ascending=False)
     assert list(cap["source"]) == ["clip"] * 3 and list(cap["healthy_episode_id"]) == ["clip:walk"] * 3
     assert not (out / "episodes.parquet").exists() or len(pd.read_parquet(out / "episodes.parquet")) == 0
-    ref = clip_capacity("walk", humanoid, "gluteus_medius", levels=(1.0, 0.6, 0.4),
+    ref = clip_capacity("walk", humanoid, "gluteus_medius", levels=(1.0, 0.4, 0.2),
                         healthy=clip_motion("walk", humanoid, calibration=1.0))
     np.testing.assert_allclose(cap["reserve_rms"].to_numpy(), [x["excess_rms"] for x in ref["levels"]], atol=1e-9)
     tol = pd.read_csv(out / "tolerance.csv").iloc[0]
-    assert tol["tolerated_level_capacity"] == ref["capacity_threshold"] == 0.6
-    assert tol["first_failing_level_capacity"] == ref["first_failing_level"] == 0.4
+    # measured: excess 2.8 % at 40 %, 6.5 % at 20 % (left hip ab/adduction); 60 % / 40 % before gluteus maximus and
+    # adductor longus took Rajagopal's paths (5.5 % at 40 %)
+    assert tol["tolerated_level_capacity"] == ref["capacity_threshold"] == 0.4
+    assert tol["first_failing_level_capacity"] == ref["first_failing_level"] == 0.2
     bad = CliRunner().invoke(app, ["sweep", "--motion", "walk", "--group", "gluteus_medius", "--criterion", "capacity",
                                    "--capacity-source", "video", "--out", str(tmp_path / "bad")])
     assert bad.exit_code == 2 and "--capacity-source" in bad.output
