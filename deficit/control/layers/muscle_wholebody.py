@@ -92,7 +92,8 @@ class MuscleWholeBodyLayer(TrackingLayer):
                  flat_steps: int = 0, limit_margin: float | None = 0.15, w_limit: float = 30.0,
                  limit_kp: float = 400.0, limit_kd: float = 40.0, corner_height_m: float | str | None = "auto",
                  unload_s: float = 0.2, w_unload: float = 3.0, joint_inertia_weight: bool = False,
-                 qdd_max: float | None = None, **tracking):
+                 qdd_max: float | None = None, support_lifting: bool = True, walk_com_h_pos: bool = False, heel_off_s: float = 0.25,
+                 walk_contact_height_m: float = 0.025, walk_landing: bool = True, **tracking):
         tracking.setdefault("mass_matrix_every", 1)
         if tracking.get("walking") is None:
             # a looping clip without flight phases; a looping clip's last frame is its first pose again,
@@ -114,7 +115,9 @@ class MuscleWholeBodyLayer(TrackingLayer):
                            w_am=w_am, am_kd=am_kd, a_com_max=a_com_max, alpha_max=alpha_max,
                            flat_steps=flat_steps, limit_margin=limit_margin, w_limit=w_limit, limit_kp=limit_kp,
                            limit_kd=limit_kd, corner_height_m=corner_height_m, unload_s=unload_s,
-                           w_unload=w_unload, joint_inertia_weight=joint_inertia_weight, qdd_max=qdd_max)
+                           w_unload=w_unload, joint_inertia_weight=joint_inertia_weight, qdd_max=qdd_max,
+                           support_lifting=support_lifting, walk_com_h_pos=walk_com_h_pos, heel_off_s=heel_off_s,
+                           walk_contact_height_m=walk_contact_height_m, walk_landing=walk_landing)
         # settings by the clip's content (walking: a looping clip without flight, the tracking layer's
         # rule): a walk lets the COM fall toward the swing side horizontally (the next step catches
         # it) and lands heel or toe first (only the sole corners near the ground push); a stance
@@ -171,19 +174,115 @@ class MuscleWholeBodyLayer(TrackingLayer):
         si = 0 if stance[0] == "right" else 1
         return soles[stance[0]] + Rh @ (rc - ref.soles[i, si])
 
+    # --- walking: a foot the clip lifts while the physics still has it on the ground -------------
+    def _walking_contacts(self, ref) -> np.ndarray:
+        """(n, 2) the clip's foot contacts at the simulation rate. Walking (option `walk_contact_height_m`
+        > 0): each labelled contact run is extended backward (heel strike) and forward (toe-off) over the
+        steps where the clip's lowest sole corner stays within walk_contact_height_m of the clip's ground.
+        The clip's labels (deficit.motion.contacts.detect_contacts) also ask the foot to move slower than
+        0.4 m/s, which cuts the rolling heel strike and toe-off: measured, every walk clip (the built-in
+        walk, the OpenSim trial, MASS's walk, CMU 35_02) then has no double support at all, so the
+        controller held the landing foot in the air while the body fell forward over the pushing foot's
+        toes (OpenSim trial, torque-only: physical COP 15-40 cm behind the COM from 0.1 s on)."""
+        c = np.asarray(ref.contacts, bool).copy()
+        hgt = self.params["walk_contact_height_m"]
+        if not self.params["walking"] or not hgt:
+            return c
+        n = c.shape[0]
+        corners = self.rig.sole_corners()  # (4, 3) in the foot frame
+        low = np.zeros((n, 2))
+        kin = self.kin
+        for s0 in range(0, n, 2048):
+            blk = slice(s0, min(n, s0 + 2048))
+            Rb, Pb, _ = kin.fk_batch(ref.root_pos[blk], ref.root_quat[blk], ref.q_sph[blk], ref.q_rev[blk])
+            for si, sd in enumerate(("right", "left")):
+                b = kin.body_index[self.rig.foot[sd]]
+                pts = Pb[:, b][:, None, :] + np.einsum("tab,kb->tka", Rb[:, b], corners)
+                low[blk, si] = pts[:, :, 1].min(axis=1)
+        near = low - np.percentile(low, 2) < hgt
+        for si in range(2):
+            col = c[:, si].copy()
+            for k in range(1, n):  # forward: toe-off
+                if col[k - 1] and near[k, si]:
+                    col[k] = True
+            for k in range(n - 2, -1, -1):  # backward: heel strike
+                if col[k + 1] and near[k, si]:
+                    col[k] = True
+            c[:, si] = col
+        return c
+
+    def _com_target_walking(self, c_tgt, c) -> np.ndarray:
+        """Walking only (option `walk_com_h_pos`, default off = False): the horizontal COM is regulated
+        by its velocity alone (the next foot placement, not the stance foot, corrects its position, as in
+        SIMBICON); the clip's COM-to-sole offset jumps at each landing when the actual step length differs
+        from the clip's, which asked for a_com_max forward (measured on the OpenSim trial: target 0.25 m
+        ahead of the COM after the first heel strike)."""
+        if not self.params["walking"] or self.params["walk_com_h_pos"]:
+            return c_tgt
+        out = np.array(c_tgt, float)
+        out[[0, 2]] = c[[0, 2]]
+        return out
+
+    def _heel_off_flat(self, stance, ref, i) -> list:
+        """The stance feet brought flat. Walking (option `heel_off_s` > 0): a stance foot whose clip contact
+        ends within heel_off_s follows the clip's ankle instead (the heel rises in terminal stance and the
+        forefoot corners carry the load; held flat, the stance leg has to bend and the pelvis sank 6 cm
+        below the clip's by the end of the first stance of the OpenSim trial)."""
+        hs = self.params["heel_off_s"]
+        if not self.params["walking"] or not hs:
+            return list(stance)
+        sides = {"right": 0, "left": 1}
+        return [sd for sd in stance if self._lift[i, sides[sd]] > hs * ref.hz]
+
+    def _swing_feet(self, stance, touching, c_ref) -> list:
+        """The feet given a swing row: not in stance and not in contact in the clip; walking (option
+        `walk_landing`) also a foot the clip has landed that has not touched the ground yet (it keeps its
+        swing target, the clip's sole on the ground, instead of being left to the joint PD alone:
+        measured on the OpenSim trial, torque-only, the right foot touched 0.2 s after the clip's
+        heel strike while the body fell forward over the left toes)."""
+        sides = {"right": 0, "left": 1}
+        landing = self.params["walking"] and self.params["walk_landing"]
+        return [sw for sw in ("right", "left") if sw not in stance and sw not in touching
+                and (not c_ref[sides[sw]] or landing)] if landing else \
+            [sw for sw in ("right", "left") if sw not in stance and not c_ref[sides[sw]]]
+
+    def _lifting_feet(self, stance, touching) -> list:
+        """Walking only: the feet PyBullet reports on the ground that the clip has already lifted (a
+        toe-off that lags the clip, a swing foot that lands early). They stay in the model as support
+        (their contact points can push, as the physics lets them) but are not pinned and are unloaded,
+        so the swing row lifts them; without this, the model's support is smaller than the physics' and
+        the swing row pulls against the ground (measured: residual of swing_left 6e4 at 0.4 s on the
+        OpenSim trial, README "Walking through the muscle-aware controller")."""
+        if not self.params["walking"] or not self.params["support_lifting"]:
+            return []
+        return [sd for sd in touching if sd not in stance]
+
+    def _unload_lifting(self, add, stance, lifting, counts, nb, m_tot) -> None:
+        """The normal force of each lifting foot driven to zero (weight w_unload, per kg as the COM rows)."""
+        if not lifting:
+            return
+        k0 = sum(counts[:len(stance)])
+        for sd, npts in zip(lifting, counts[len(stance):]):
+            Fy = np.zeros((1, nb))
+            for k in range(k0, k0 + npts):
+                Fy[0, 4 * k:4 * k + 4] = self._V[1]
+            add(None, Fy / m_tot, np.zeros(1), self.params["w_unload"], "lift_" + sd)
+            k0 += npts
+
     def _build(self, p, body, state, t_s: float) -> dict:
         ref = self._ensure_ref()
         if getattr(self, "_sole_vel_ref", None) is not ref:
             self._sole_vel = np.gradient(ref.soles, 1.0 / ref.hz, axis=0) if ref.n > 1 else np.zeros_like(ref.soles)
             self._sole_vel_ref = ref
         if getattr(self, "_lift_ref", None) is not ref:
+            self._contacts = self._walking_contacts(ref)
             # steps until each foot's clip contact ends (a large number when it does not end soon)
             n_ = ref.contacts.shape[0]
             lift = np.full((n_, 2), 10 ** 9)
             for si in range(2):
                 nxt = 10 ** 9
                 for k in range(n_ - 1, -1, -1):
-                    if not ref.contacts[k, si]:
+                    if not self._contacts[k, si]:
                         nxt = k
                     lift[k, si] = nxt - k
             self._lift, self._lift_ref = lift, ref
@@ -195,7 +294,7 @@ class MuscleWholeBodyLayer(TrackingLayer):
         self._Rh = self._heading_rotation(ref, i) if pr["heading_frame"] else None
         Rh = self._Rh if self._Rh is not None else np.eye(3)
         # --- support ---------------------------------------------------------------------------
-        c_ref = ref.contacts[i]
+        c_ref = self._contacts[i]
         ref_stance = [sd for sd, c in zip(("right", "left"), c_ref) if c]
         cpts = []
         for cp in p.getContactPoints(bodyA=body):
@@ -205,11 +304,12 @@ class MuscleWholeBodyLayer(TrackingLayer):
         touching = [sd for sd in ("right", "left") if any(c[0] == sd for c in cpts)]
         flat = self._flat_count = flat_step_counts(cpts, self._flat_count)
         stance = [sd for sd in ref_stance if sd in touching] or touching
+        lifting = self._lifting_feet(stance, touching)
         # contact points: a flat stance sole's inset corners; a foot touching on an edge or a corner:
         # PyBullet's contact points on it (a heel strike, a toe-off), so the model is never without
         # the support that the physics has
         corners, bodies, flat_feet, counts = [], [], [], []
-        for sd in stance:
+        for sd in stance + lifting:
             b = self.foot_body[sd]
             if pr["flat_steps"] <= 0 or flat[sd] >= pr["flat_steps"]:
                 pts = F.pos[b] + (self.sole_point + self._inset_corners) @ F.R[b].T
@@ -235,8 +335,9 @@ class MuscleWholeBodyLayer(TrackingLayer):
             JV[:, 4 * k:4 * k + 4] = J.T @ self._V
         # --- joint PD targets -------------------------------------------------------------------
         qr_sph = ref.q_sph[i].copy()
-        if stance:
-            qr_sph = self._flat_stance_feet(F, qr_sph, stance)
+        flat_targets = self._heel_off_flat(stance, ref, i)
+        if flat_targets:
+            qr_sph = self._flat_stance_feet(F, qr_sph, flat_targets)
         q_rev, qdd_j = joint_pd_accelerations(self, kin, state, ref, i, qr_sph, qd, stance, pr)
         M = F.mass_matrix()
         # --- rows ---------------------------------------------------------------------------------
@@ -258,11 +359,12 @@ class MuscleWholeBodyLayer(TrackingLayer):
         c_tgt = a_com = None
         if stance:
             c_tgt = self._com_target(soles, ref, i, stance, Rh)
+            c_tgt = self._com_target_walking(c_tgt, c)
             a_ff = Rh @ ref.com_acc[i]
             a_com = a_ff + pr["wb_com_kp"] * (c_tgt - c) + pr["wb_com_kd"] * (Rh @ ref.com_vel[i] - cv)
             a_com = _clip_norm(a_com - a_ff, pr["a_com_max"]) + a_ff
-            # support points do not slide
-            for J in Jcs:
+            # support points do not slide (a lifting foot's points may: it is leaving the ground)
+            for J in Jcs[:sum(counts[:len(stance)])]:
                 add(J, None, -pr["contact_kv"] * (J @ v), pr["w_contact"], "contact")
             # COM, exactly: m c'' = Σ f + m g
             Fsum = np.zeros((3, nb))
@@ -301,9 +403,10 @@ class MuscleWholeBodyLayer(TrackingLayer):
                             Fy[0, 4 * k:4 * k + 4] = self._V[1]
                         add(None, Fy / m_tot, np.zeros(1), pr["w_unload"] * u, "unload_" + sd)
                     k0 += npts
+            self._unload_lifting(add, stance, lifting, counts, nb, m_tot)
             # stance soles stay flat
             ax, _ = F.dof_axes()
-            for sd in stance:  # every supporting sole is brought flat (also one landing on an edge)
+            for sd in flat_targets:  # every supporting sole is brought flat (also one landing on an edge)
                 b = self.foot_body[sd]
                 Jw = ax.T.copy()
                 Jw[:, :3] = 0.0
@@ -319,9 +422,7 @@ class MuscleWholeBodyLayer(TrackingLayer):
             v_err = cv - Rh @ ref.com_vel[i]
             place = pr["swing_cd"] * d_err + pr["swing_cv"] * v_err
             place[1] = 0.0
-            for sw in ("right", "left"):
-                if sw in stance or c_ref[sides[sw]]:
-                    continue
+            for sw in self._swing_feet(stance, touching, c_ref):
                 si = sides[sw]
                 Js = F.point_jacobian(self.foot_body[sw], soles[sw])
                 p_des = c + Rh @ (ref.soles[i, si] - ref.com[i]) + place
@@ -360,6 +461,8 @@ class MuscleWholeBodyLayer(TrackingLayer):
             row[0, 6 + dof] = 1.0
             add(row, None, np.array([qdd_lim]), pr["w_limit"], "limit")
         h = self._bias(p, body, state, v)
-        self.last = dict(stance=stance, flat=flat_feet, com=c, com_vel=cv, com_tgt=c_tgt, a_com=a_com, n_contacts=nc)
+        self.last = dict(stance=stance, flat=flat_feet, com=c, com_vel=cv, com_tgt=c_tgt, a_com=a_com, n_contacts=nc,
+                         lifting=lifting, com_vel_ref=Rh @ ref.com_vel[i], corners=np.array(corners),
+                         com_sole_err=d_err if stance else None)  # COM relative to the stance sole minus the clip's
         return dict(M=M, h=h, JV=JV, Tq=np.vstack(rows_q), Ub=np.vstack(rows_b), r=np.concatenate(rhs),
                     nb=nb, nc=nc, V=self._V, labels=labels)
