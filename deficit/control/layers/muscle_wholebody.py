@@ -242,9 +242,11 @@ class MuscleWholeBodyLayer(TrackingLayer):
         heel strike while the body fell forward over the left toes)."""
         sides = {"right": 0, "left": 1}
         landing = self.params["walking"] and self.params["walk_landing"]
-        return [sw for sw in ("right", "left") if sw not in stance and sw not in touching
-                and (not c_ref[sides[sw]] or landing)] if landing else \
-            [sw for sw in ("right", "left") if sw not in stance and not c_ref[sides[sw]]]
+        if not landing:
+            return [sw for sw in ("right", "left") if sw not in stance and not c_ref[sides[sw]]]
+        # and only a foot off the ground: a lifting foot still on it is unloaded and left to the joint
+        # PD (measured, trial torque-only seeds 0/1: 1.67/1.6 s; with a swing row on it too 1.1/1.07 s)
+        return [sw for sw in ("right", "left") if sw not in stance and sw not in touching]
 
     def _lifting_feet(self, stance, touching) -> list:
         """Walking only: the feet PyBullet reports on the ground that the clip has already lifted (a
