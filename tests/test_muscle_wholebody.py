@@ -130,3 +130,40 @@ def test_balance_clip_at_calibration_1_with_activation_dynamics():
     ok = [sim_module.run_episode(_config(None, seed=s, activation_dynamics="first_order"), traces=False).success
           for s in range(4)]
     assert sum(ok) >= 2, ok
+
+
+def test_walking_contacts_add_double_support_and_leave_stance_clips_alone(character):
+    """Walking: the clip's labelled contacts (which ask a foot to move slower than 0.4 m/s, so they cut the
+    rolling heel strike and toe-off) are extended over the steps where the clip's lowest sole corner stays
+    near its ground. Measured on the built-in walk: double support 5% of the steps labelled, 27.5%
+    extended (healthy gait: ~20-25% of the cycle, Perry & Burnfield 2010, two double supports of ~10-12%
+    each). A stance clip keeps its labels exactly."""
+    from deficit.control.registry import make_layer
+
+    walk = make_layer("muscle_whole_body", "walk", {}, character=character, duration_s=2.0)
+    assert walk.params["walking"]
+    ref = walk._ensure_ref()
+    ext = walk._walking_contacts(ref)
+    lab = np.asarray(ref.contacts, bool)
+    assert (ext | lab).sum() == ext.sum()  # a superset of the labels
+    assert lab.all(axis=1).mean() < 0.1
+    assert 0.15 < ext.all(axis=1).mean() < 0.35, ext.all(axis=1).mean()
+    off = make_layer("muscle_whole_body", "walk", {"walk_contact_height_m": 0.0}, character=character, duration_s=2.0)
+    assert np.array_equal(off._walking_contacts(off._ensure_ref()), lab)
+    bal = make_layer("muscle_whole_body", "balance", {}, character=character, duration_s=2.0)
+    assert not bal.params["walking"]
+    bref = bal._ensure_ref()
+    assert np.array_equal(bal._walking_contacts(bref), np.asarray(bref.contacts, bool))
+    assert bal._heel_off_flat(["right"], bref, 0) == ["right"] and bal._lifting_feet(["right"], ["right", "left"]) == []
+
+
+@pytest.mark.slow
+def test_walk_at_calibration_1_lasts_longer_with_the_walking_support_rules():
+    """Issue 16's setting on the built-in walk, seeds 0-2 (~40 s). Measured 2026-12-17 (README "Walking
+    through the muscle-aware controller"): survival 30/27/27 frames (sum 84) with the walking rules off
+    (support_lifting False, walk_com_h_pos True, heel_off_s 0, walk_contact_height_m 0, walk_landing
+    False: the controller before them), 33/35/32 (sum 100) with them. Still a fall within 1.2 s."""
+    frames = [sim_module.run_episode(EpisodeConfig(motion="walk", seed=s, duration_s=4.0, options={
+        **PAIR, "f0_scale": 1.0 / CAL, "activation_dynamics": "first_order"}), traces=False).survived_frames
+        for s in range(3)]
+    assert sum(frames) >= 92, frames
