@@ -36,6 +36,12 @@ Settings depend only on the clip's content: walking (a looping clip without flig
 the COM gently horizontally and lets only the sole corners near the ground push; stance clips hold
 the COM firmly.
 
+Walking-only rules (2026-12-17, README "Walking through the muscle-aware controller"): the clip's contacts
+extended by sole height (its labels have no double support), a landing foot keeps its swing row until it
+touches, a lifting foot still on the ground stays an unpinned, unloaded support, the heel may rise in the
+last heel_off_s of a contact, the horizontal COM held by velocity. Torque-only they lengthen the walks
+(OpenSim trial 0.9 -> 1.6 s); through the muscles with activation dynamics the walk still falls by 1.2 s.
+
 Measured on the issue-15 anatomy (calibration 1 = f0_scale 1/3 of the file's 3.0, first-order activation
 dynamics 10/40 ms, 2026-12-17): the balance clip succeeds in 7 of 10 seeds on the current muscle file
 (seeds 1 and 6 fail at 8.5 s, shifting back onto both feet) and in 9 of 10 on the file before the
