@@ -35,6 +35,15 @@ LINK_FRICTION = 0.9  # lateral friction of every humanoid link, as DeepMimic set
 FOOT_BODIES = ("right_ankle", "left_ankle")  # the bodies allowed to touch the ground
 SOLE_POINT_M = np.array([0.045, -0.05, 0.0])  # middle of the sole in the foot frame
 SOLE_HALF_M = np.array([0.0885, 0.045])  # half length (x) and half width (z) of the sole
+# Torsional ("spinning") friction of the soles. PyBullet touches the ground in 1-4 points, and a point
+# transmits no moment about the contact normal, so a foot standing on its heel or toe edge (landing,
+# pushing off) can spin freely, which a sole cannot: its contact is a patch. A circular patch of
+# radius r under uniform pressure resists twisting up to (2/3) mu r N (Coulomb friction integrated over
+# the disc; e.g. K. L. Johnson, Contact Mechanics, 1985, ch. 7); Bullet's limit per contact point is
+# (foot spinning x ground mu + ground spinning x foot mu) N = 0.02 x 0.9 N = 0.018 m x N, i.e. r = 3 cm,
+# a heel's or a forefoot's patch. Measured (issue 16, muscle_whole_body balance at calibration 1 with
+# activation dynamics): the feet's spins on an edge ended 3 of 10 episodes; README "Foot contact".
+FOOT_SPINNING_FRICTION_M = 0.02
 
 
 def pybullet_data_path() -> str:
@@ -209,6 +218,9 @@ def load_humanoid(p, base_pos=(0.0, STANDING_PELVIS_M, 0.0), base_quat=(0, 0, 0,
         # DeepMimic sets 0.9 on every link (URDF default 0.5); its walk policy needs it (measured:
         # with 0.5 it falls in 4 of 5 seeds within 10 s, with 0.9 it walks 5 of 5)
         p.changeDynamics(body, link, lateralFriction=LINK_FRICTION)
+    for link in range(p.getNumJoints(body)):
+        if p.getJointInfo(body, link)[12].decode() in FOOT_BODIES:
+            p.changeDynamics(body, link, spinningFriction=FOOT_SPINNING_FRICTION_M)
     disable_motors(p, body)
     return body
 
