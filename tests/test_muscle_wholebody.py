@@ -125,11 +125,12 @@ def test_balance_clip_at_calibration_1_without_activation_dynamics():
 @pytest.mark.slow
 def test_balance_clip_at_calibration_1_with_activation_dynamics():
     """Issue 16's setting (calibration 1, first-order activation dynamics 10/40 ms), the whole balance
-    clip. Measured over seeds 0-9 on the current muscle file: 7 succeed (seed 0 falls at 4.8 s, seeds 1
-    and 6 at 8.5 s: README "muscle_whole_body"); here seeds 0-3 (~3 min), measured 2 of 4 (seeds 2, 3)."""
+    clip. Measured over seeds 0-9 on the current muscle file with the soles' torsional friction: 9 succeed
+    (seed 4 falls at 6.0 s: README "muscle_whole_body", "Foot contact"; without that friction 7 of 10 on the
+    file before the hip-rotation routing, seeds 0, 1 and 6 falling); here seeds 0-3 (~3 min), measured 4 of 4."""
     ok = [sim_module.run_episode(_config(None, seed=s, activation_dynamics="first_order"), traces=False).success
           for s in range(4)]
-    assert sum(ok) >= 2, ok
+    assert sum(ok) >= 3, ok
 
 
 def test_hop_settings_only_for_clips_with_flight(character):
