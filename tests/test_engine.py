@@ -32,7 +32,9 @@ def _world_params(sim: MuscleSim) -> dict:
     (none of them can actuate anything)."""
     return {"engine": sim.p.getPhysicsEngineParameters(), "plane_friction": sim.p.getDynamicsInfo(sim.plane, -1)[1],
             "link_friction": [sim.p.getDynamicsInfo(sim.body, link)[1]
-                              for link in range(-1, sim.p.getNumJoints(sim.body))]}
+                              for link in range(-1, sim.p.getNumJoints(sim.body))],
+            "link_spinning_friction": [sim.p.getDynamicsInfo(sim.body, link)[7]  # the soles' patch
+                                       for link in range(-1, sim.p.getNumJoints(sim.body))]}
 
 
 def _ragdoll(world: dict):
@@ -58,6 +60,9 @@ def _ragdoll(world: dict):
     for link in range(-1, p.getNumJoints(body)):
         p.changeDynamics(body, link, linearDamping=0, angularDamping=0, jointDamping=0,
                          lateralFriction=world["link_friction"][link + 1])
+    for link in range(-1, p.getNumJoints(body)):
+        if world["link_spinning_friction"][link + 1]:
+            p.changeDynamics(body, link, spinningFriction=world["link_spinning_friction"][link + 1])
     for j in range(p.getNumJoints(body)):  # PyBullet motorizes every joint by default: zero force
         kind = p.getJointInfo(body, j)[2]
         if kind == p.JOINT_REVOLUTE:
@@ -316,6 +321,8 @@ def test_zero_strength_episode_moves_exactly_like_a_ragdoll(character, monkeypat
             while done < steps:
                 rp.stepSimulation()
                 done += 1
-            assert np.abs(_full_state(rp, rbody, sim.io.indices) - state).max() <= 1e-12, steps
+            # to rounding: exactly 0 before the soles had spinning friction, 2.0e-12 since (measured over the
+            # 3 s; a torque of 1e-3 N·m left on a limb of 0.01 kg·m² changes its velocity by 1e-2 rad/s in 0.1 s)
+            assert np.abs(_full_state(rp, rbody, sim.io.indices) - state).max() <= 1e-10, steps
     finally:
         rp.disconnect()

@@ -126,8 +126,8 @@ def test_balance_clip_at_calibration_1_without_activation_dynamics():
 def test_balance_clip_at_calibration_1_with_activation_dynamics():
     """Issue 16's setting (calibration 1, first-order activation dynamics 10/40 ms), the whole balance
     clip. Measured over seeds 0-9 on the current muscle file with the soles' torsional friction: 9 succeed
-    (seed 4 falls at 6.0 s: README "muscle_whole_body", "Foot contact"; without that friction 7 of 10 on the
-    file before the hip-rotation routing, seeds 0, 1 and 6 falling); here seeds 0-3 (~3 min), measured 4 of 4."""
+    (seed 4 falls at 6.0 s: README "muscle_whole_body", "Foot contact"; without that friction 9 of 10 here too,
+    7 of 10 on the file before the hip-rotation routing); here seeds 0-3 (~3 min), measured 4 of 4."""
     ok = [sim_module.run_episode(_config(None, seed=s, activation_dynamics="first_order"), traces=False).success
           for s in range(4)]
     assert sum(ok) >= 3, ok

@@ -52,8 +52,9 @@ last heel_off_s of a contact, the horizontal COM held by velocity. Torque-only t
 Measured on the current muscle file (calibration 1 = f0_scale 1/3 of the file's 3.0, first-order activation
 dynamics 10/40 ms, 2026-12-17), since the soles have torsional friction (deficit.skeleton.humanoid.
 FOOT_SPINNING_FRICTION_M: a foot on one or two PyBullet contact points no longer spins freely, which ended
-every failing episode before): the balance clip succeeds in 9 of 10 seeds (seeds 0-9; seed 4 falls at 6.0 s).
-Before it: the balance clip succeeded in 7 of 10 seeds on the muscle file before the hip-rotation routing
+every failing episode before): the balance clip succeeds in 9 of 10 seeds (seeds 0-9; seed 4 falls at 6.0 s;
+without the friction also 9 of 10 on this file, seed 0 falling at 1.67 s). Before it: the balance clip
+succeeded in 7 of 10 seeds on the muscle file before the hip-rotation routing (9 of 10 with the friction)
 (seeds 1 and 6 fail at 8.5 s, shifting back onto both feet) and in 9 of 10 on the file before the
 quadriceps' condyle wrap (seeds 0-9; seed 0 falls at 4.8 s:
 its right foot spun 57° on the ground in the first 0.3 s, where the model's four sticking sole corners
