@@ -50,7 +50,7 @@ def _check_walk(character, seed, duration_s):
     assert r.success, (seed, r.fall_reason, r.fall_time_s)
     assert r.survived_frames == r.clip_frames == _frames_of(duration_s)
     # it walks: the DeepMimic policy's own pace is ~0.6 m/s (README); measured 3.65 m in 4 s (seed 0),
-    # 11.6-14.4 m in 20 s (seeds 0-2)
+    # 10.7-12.9 m in 20 s (seeds 0-2)
     start, end = frames[0][1], frames[-1][1]
     assert np.linalg.norm((end - start)[[0, 2]]) > 0.45 * duration_s
     # through the muscles: torque shortfall measured 0.095 (4 s; rigid-tendon anatomy before issue 15:
@@ -96,12 +96,11 @@ def test_jumping_jack_whole_clip_through_the_muscles(character):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issues 15/16: at calibration 3.0 the 20 s walk survives and stays 'achieved' but "
-                   "slows to a shuffle (seed 0: 2.1 m in 20 s, 0.20 m/s; the test asks > 0.45 m/s); x5.0 restores "
-                   "0.67-0.73 m/s (seeds 0-2) but also multiplies passive forces by 5 (jumping jack's static "
-                   "optimization realization error 15 -> 29%): README 'Strength calibration'")
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_walk_20_s_through_the_muscles(character, seed):
+    """Walks, not shuffles: measured 11.35 / 12.91 / 10.69 m in 20 s (seeds 0-2) since the soles have
+    torsional friction; 3.45 / 1.93 / 3.07 m without it, the feet spinning on their point contacts
+    (README "Strength calibration")."""
     _check_walk(character, seed, 20.0)
 
 
