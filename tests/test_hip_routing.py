@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from deficit.skeleton.kinematics import forward_kinematics, rest_pose
+from deficit.skeleton.kinematics import rest_pose
 
-from _helpers import frames, random_pose
+from _helpers import assert_compiled_step_matches_numpy, assert_wrapped_moment_arms_match_fd, frames, random_pose
 from test_muscles import _fd_moment_arms
 from test_shoulder_routing import _wrap_engaged
 
@@ -121,13 +121,9 @@ def _hip_wraps(character, layer):
 def test_wrapped_hip_moment_arms_match_finite_differences(character, layer):
     rng = np.random.default_rng(41)
     wraps = _hip_wraps(character, layer)
-    for q in _flexed_poses(character, rng):
-        pos, rot = frames(character.spec, q)
-        every = _wrap_engaged(layer, pos, rot)
-        assert sum(every[w] for w in wraps) >= 3
-        G, _ = layer.moment_arms(pos, rot)
-        G_fd = _fd_moment_arms(layer, character.spec, q)
-        assert np.abs(G - G_fd).max() < 1e-6, np.abs(G - G_fd).max()
+    assert_wrapped_moment_arms_match_fd(layer, character.spec, _flexed_poses(character, rng),
+                                        lambda pos, rot: sum(_wrap_engaged(layer, pos, rot)[w] for w in wraps),
+                                        _fd_moment_arms, min_engaged=3)
 
 
 def test_wrapped_hip_compiled_kernel_matches_numpy(character):
@@ -135,12 +131,5 @@ def test_wrapped_hip_compiled_kernel_matches_numpy(character):
     rng = np.random.default_rng(42)
     a = rng.uniform(0, 1, ref.M)
     wraps = _hip_wraps(character, ref)
-    for q in _flexed_poses(character, rng, 2):
-        pos, rot = forward_kinematics(character.spec, np.array([0.1, 0.9, -0.2]), np.array([0, 0, 0, 1.0]), q)
-        every = _wrap_engaged(ref, pos, rot)
-        assert any(every[w] for w in wraps)
-        quat = Rotation.from_matrix(rot).as_quat()
-        t1, s1 = ref.step(pos, rot, a, 1 / 240)
-        t2, s2 = fast.step_fast(pos, quat, a, 1 / 240)
-        assert np.allclose(s1.length_m, s2.length_m, atol=1e-12)
-        assert np.allclose(t1, t2, rtol=1e-9, atol=1e-8), np.abs(t1 - t2).max()
+    assert_compiled_step_matches_numpy(ref, fast, character.spec, _flexed_poses(character, rng, 2),
+                                       lambda pos, rot: sum(_wrap_engaged(ref, pos, rot)[w] for w in wraps), a)

@@ -10,11 +10,10 @@ OpenSim; tests/test_osim_oracle.py recomputes them when OpenSim and the model ar
 """
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
-from deficit.skeleton.kinematics import forward_kinematics, rest_pose
+from deficit.skeleton.kinematics import rest_pose
 
-from _helpers import frames, random_pose
+from _helpers import assert_compiled_step_matches_numpy, assert_wrapped_moment_arms_match_fd, frames, random_pose
 from test_muscles import _fd_moment_arms
 from test_hip_routing import WRAPPED as HIP_WRAPPED
 from test_shoulder_routing import WRAPPED as SHOULDER_WRAPPED, _wrap_engaged
@@ -132,12 +131,9 @@ def _deep_poses(character, rng, n=3):
 def test_wrapped_quadriceps_moment_arms_match_finite_differences(character, layer):
     rng = np.random.default_rng(31)
     wraps = _quad_wraps(character, layer)
-    for q in _deep_poses(character, rng):
-        pos, rot = frames(character.spec, q)
-        assert sum(_engaged(layer, pos, rot, wraps)) >= 4
-        G, _ = layer.moment_arms(pos, rot)
-        G_fd = _fd_moment_arms(layer, character.spec, q)
-        assert np.abs(G - G_fd).max() < 1e-6, np.abs(G - G_fd).max()
+    assert_wrapped_moment_arms_match_fd(layer, character.spec, _deep_poses(character, rng),
+                                        lambda pos, rot: sum(_engaged(layer, pos, rot, wraps)), _fd_moment_arms,
+                                        min_engaged=4)
 
 
 def test_wrapped_quadriceps_compiled_kernel_matches_numpy(character):
@@ -145,14 +141,8 @@ def test_wrapped_quadriceps_compiled_kernel_matches_numpy(character):
     rng = np.random.default_rng(32)
     a = rng.uniform(0, 1, ref.M)
     wraps = _quad_wraps(character, ref)
-    for q in _deep_poses(character, rng, 2):
-        pos, rot = forward_kinematics(character.spec, np.array([0.1, 0.9, -0.2]), np.array([0, 0, 0, 1.0]), q)
-        assert any(_engaged(ref, pos, rot, wraps))
-        quat = Rotation.from_matrix(rot).as_quat()
-        t1, s1 = ref.step(pos, rot, a, 1 / 240)
-        t2, s2 = fast.step_fast(pos, quat, a, 1 / 240)
-        assert np.allclose(s1.length_m, s2.length_m, atol=1e-12)
-        assert np.allclose(t1, t2, rtol=1e-9, atol=1e-8), np.abs(t1 - t2).max()
+    assert_compiled_step_matches_numpy(ref, fast, character.spec, _deep_poses(character, rng, 2),
+                                       lambda pos, rot: sum(_engaged(ref, pos, rot, wraps)), a)
 
 
 # ------------------------------------------------------------------ the ankle's dorsiflexors
