@@ -61,8 +61,8 @@ its right foot spun 57° on the ground in the first 0.3 s, where the model's fou
 met PyBullet's one or two contact points and the solver hit its iteration cap), with peak hip abduction
 0.9-1.1 and plantarflexion 0.6-1.2 N·m/kg. The defaults that do it: the angular momentum about the COM
 damped (w_am 1; without it 4/10) and a stance clip's horizontal COM held firmly (w_com_h 100; with w_am 1
-and 10: 7/10, the failures drift off the foot over 1-2 s of the static one-leg stance). The walk still
-falls within 1 s (seeds 0, 1), the jumping jack never leaves the ground.
+and 10: 7/10, the failures drift off the foot over 1-2 s of the static one-leg stance). (At the time the walk
+fell within 1 s and the jumping jack never left the ground; see the walking and hop notes above.)
 
 Measured earlier (old anatomy, calibration 1 = options f0_scale 0.5, first-order activation dynamics 10/40 ms,
 2026-12-17, OMP/OPENBLAS threads 1): the balance clip (10.9 s, 4.7 s on the right foot) succeeds
