@@ -144,6 +144,15 @@ def test_hop_settings_only_for_clips_with_flight(character):
     assert (lay["balance"].params["w_com"], lay["balance"].params["w_com_h"]) == (10.0, 100.0)
     assert (lay["walk"].params["w_com"], lay["walk"].params["w_com_h"]) == (10.0, 1.0)
     assert (lay["jumping_jack"].params["w_com"], lay["jumping_jack"].params["w_com_h"]) == (30.0, 10.0)
+    # the reference's flight table (one home: the resampled reference, beside next_flight): each flight's
+    # frames carry its first and last frame, both feet off in between and a foot down right after
+    ref = lay["jumping_jack"]._ensure_ref()
+    air = ~np.asarray(ref.contacts, bool).any(axis=1)
+    starts = sorted(set(int(f) for f in ref.next_flight if f >= 0))
+    assert len(starts) >= 5 and np.array_equal(ref.flight_start >= 0, air)
+    for f0 in starts:
+        f1 = int(ref.flight_end[f0])
+        assert ref.flight_start[f0] == f0 and air[f0:f1 + 1].all() and (f1 + 1 == ref.n or not air[f1 + 1])
 
 
 @pytest.mark.slow

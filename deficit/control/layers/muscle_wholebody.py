@@ -209,58 +209,41 @@ class MuscleWholeBodyLayer(TrackingLayer):
         return soles[stance[0]] + Rh @ (rc - ref.soles[i, si])
 
     # --- hops (clips with flight phases only) -------------------------------------------------------
-    def _flight_table(self, ref):
-        """Per flight of the clip, keyed by its first frame: its last frame and its duration (s); and
-        per clip frame in flight, the first frame of its flight."""
-        if getattr(self, "_flight_ref", None) is not ref:
-            air = ~np.asarray(ref.contacts, bool).any(axis=1)
-            end, dur, start = {}, {}, np.full(ref.n, -1)
-            k = 0
-            while k < ref.n:
-                if air[k]:
-                    k1 = k
-                    while k1 + 1 < ref.n and air[k1 + 1]:
-                        k1 += 1
-                    end[k], dur[k] = k1, (k1 - k + 1) / ref.hz
-                    start[k:k1 + 1] = k
-                    k = k1 + 1
-                else:
-                    k += 1
-            self._flight_end, self._flight_dur, self._flight_start, self._flight_ref = end, dur, start, ref
-        return self._flight_end, self._flight_dur
+    @staticmethod
+    def _flight_s(ref, nf) -> float:
+        """Duration of the clip's flight starting at frame nf (ref.flight_end: its last frame), s."""
+        return (ref.flight_end[nf] - nf + 1) / ref.hz
 
-    def _hop_airborne(self, F, v, ref, i) -> bool:
+    def _hop_airborne(self, F, vy, ref, i) -> bool:
         """The model's flight: the clip's flight phase, or, within takeoff_window_s before it while the
         clip's COM rises, as soon as the COM rises at the clip's take-off height above the feet (the legs
         are extended: pushing on with straight legs only keeps the feet on the ground). Held until the
         clip lands. Remembers (model take-off frame, the clip's flight start frame) in self._hop."""
-        end, dur = self._flight_table(ref)
         if i <= self._air_until:
             return True
         if not ref.contacts[i].any():
-            f0 = int(self._flight_start[i])
-            self._air_until, self._hop = end[f0], (i, f0)
+            f0 = int(ref.flight_start[i])
+            self._air_until, self._hop = int(ref.flight_end[f0]), (i, f0)
             return True
         nf = int(ref.next_flight[i])
-        if nf < 0 or nf not in dur or (nf - i) > self.params["takeoff_window_s"] * ref.hz:
+        if nf < 0 or (nf - i) > self.params["takeoff_window_s"] * ref.hz:
             return False
-        vy = float(F.com_jacobian()[1] @ v)
         soles = self._soles(F)
         h = float(F.com_total[1] - 0.5 * (soles["right"][1] + soles["left"][1]))
         if vy > 0.0 and h >= self._hop_h_takeoff(ref, nf) and ref.com_vel[i][1] > 0.0:
-            self._air_until, self._hop = end[nf], (i, nf)
+            self._air_until, self._hop = int(ref.flight_end[nf]), (i, nf)
             return True
         return False
 
-    def _hop_frame(self, i) -> int:
+    def _hop_frame(self, ref, i) -> int:
         """The clip frame a model in flight follows: the clip's flight start + the steps since the
         model's take-off, at most the clip's last flight frame."""
         i_to, f0 = self._hop
-        return min(f0 + (i - i_to), self._flight_end[f0])
+        return min(f0 + (i - i_to), int(ref.flight_end[f0]))
 
     def _hop_v_need(self, ref, nf) -> float:
         """Take-off vertical COM speed for the clip's flight starting at frame nf, m/s."""
-        return self.params["takeoff_margin"] * GRAVITY * self._flight_table(ref)[1][nf] / 2.0
+        return self.params["takeoff_margin"] * GRAVITY * self._flight_s(ref, nf) / 2.0
 
     @staticmethod
     def _hop_h_takeoff(ref, nf) -> float:
@@ -278,15 +261,14 @@ class MuscleWholeBodyLayer(TrackingLayer):
         COM acceleration that reaches the take-off speed v = takeoff_margin g T_f / 2 (T_f the clip's
         flight) at the clip's take-off height above the support (h: the actual COM height above it, m);
         elsewhere a_y (the clip's, PD)."""
-        end, dur = self._flight_table(ref)
         nf = int(ref.next_flight[i])
-        if nf < 0 or nf not in dur or (nf - i) > self.params["push_window_s"] * ref.hz or ref.com_vel[i][1] <= 0.0:
+        if nf < 0 or (nf - i) > self.params["push_window_s"] * ref.hz or ref.com_vel[i][1] <= 0.0:
             return a_y
         v_need = self._hop_v_need(ref, nf)
         h_to = self._hop_h_takeoff(ref, nf)
         return (v_need ** 2 - max(vy, 0.0) ** 2) / (2.0 * max(h_to - h, 0.02))
 
-    def _flight_feet(self, add, F, v, ref, i, stance, c_ref, Rh, air) -> None:
+    def _flight_feet(self, add, F, v, c, cv, ref, i, stance, c_ref, Rh, air) -> None:
         """Feet without support in a hop's flight or landing (not yet touching where the clip has
         contact). In the model's flight each sole follows the clip's flight from its take-off on (the
         clip's frame f0 + steps since the model's take-off, to the clip's last flight frame): its
@@ -294,10 +276,8 @@ class MuscleWholeBodyLayer(TrackingLayer):
         and its horizontal place relative to the COM as the clip's. Landing: the clip's sole relative to
         the COM, vertically too (the legs reach for the ground)."""
         pr = self.params
-        c = F.com_total
-        cv = F.com_jacobian() @ v
         soles = self._soles(F)
-        j = self._hop_frame(i) if air else i
+        j = self._hop_frame(ref, i) if air else i
         for si, sw in enumerate(("right", "left")):
             if sw in stance or (stance and not c_ref[si]):  # supported, or a swing row of the stance block
                 continue
@@ -464,7 +444,10 @@ class MuscleWholeBodyLayer(TrackingLayer):
             corners += list(pts)
             bodies += pb
             counts.append(len(pts))
-        air = self.params["flight"] and self._hop_airborne(F, v, ref, i)
+        Jc = F.com_jacobian()
+        c = F.com_total
+        cv = Jc @ v
+        air = self.params["flight"] and self._hop_airborne(F, float(cv[1]), ref, i)
         if air:  # hops, from take-off to the clip's touch-down: no support in the model, whatever touches
             stance, corners, bodies, flat_feet, counts = [], [], [], [], []
         nc = len(corners)
@@ -474,7 +457,7 @@ class MuscleWholeBodyLayer(TrackingLayer):
         for k, J in enumerate(Jcs):
             JV[:, 4 * k:4 * k + 4] = J.T @ self._V
         # --- joint PD targets -------------------------------------------------------------------
-        ij = self._hop_frame(i) if air else i  # a hop's flight: the clip's flight from the model's take-off on
+        ij = self._hop_frame(ref, i) if air else i  # a hop's flight: the clip's flight from the model's take-off on
         qr_sph = ref.q_sph[ij].copy()
         flat_targets = self._heel_off_flat(stance, ref, ij)
         if flat_targets:
@@ -492,9 +475,6 @@ class MuscleWholeBodyLayer(TrackingLayer):
             labels.extend([label] * len(wgt))
 
         m_tot = float(np.sum(kin.mass))
-        Jc = F.com_jacobian()
-        c = F.com_total
-        cv = Jc @ v
         soles, sup_act, sup_ref = self._support(F, ref, i, stance)
         sides = {"right": 0, "left": 1}
         c_tgt = a_com = None
@@ -589,7 +569,7 @@ class MuscleWholeBodyLayer(TrackingLayer):
             Ao[:, 3:6] = np.eye(3)
             add(Ao, None, alpha, pr["w_orient"], "pelvis")
         if pr["flight"]:
-            self._flight_feet(add, F, v, ref, i, stance, c_ref, Rh, air)
+            self._flight_feet(add, F, v, c, cv, ref, i, stance, c_ref, Rh, air)
         Aj = np.zeros((nd, nv))
         Aj[:, 6:] = np.eye(nd)
         wj = np.where(self._is_leg, pr["w_joint"], pr["w_upper"])

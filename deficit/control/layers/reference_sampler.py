@@ -102,6 +102,19 @@ class ResampledReference:
             if air[k] and (k == 0 or not air[k - 1]):
                 nxt = k
             self.next_flight[k] = nxt if not air[k] else -1
+        # each flight frame's flight: its first and its last frame (-1 outside flights)
+        self.flight_start = np.full(n, -1)
+        self.flight_end = np.full(n, -1)
+        k = 0
+        while k < n:
+            if air[k]:
+                k1 = k
+                while k1 + 1 < n and air[k1 + 1]:
+                    k1 += 1
+                self.flight_start[k:k1 + 1], self.flight_end[k:k1 + 1] = k, k1
+                k = k1 + 1
+            else:
+                k += 1
         # kinematics of the reference
         self.com = np.zeros((n, 3))
         self.ee = np.zeros((n, len(rig.end_effectors), 3))
