@@ -35,6 +35,7 @@ from deficit.experiments.fileio import atomic_write_json, read_json, remove_temp
 from deficit.experiments.layout import MANIFEST, PARTS_DIR, PLAN, REJECTED_DIR, TRACES_DIR
 from deficit.experiments.plan import SweepPlan, expand, load_character, preflight
 from deficit.experiments.provenance import files_hashes, git_commit, utc_now
+from deficit.experiments.sharing import EpisodeSharing
 from deficit.experiments.store import (
     check_dir,
     check_output_dir,
@@ -61,7 +62,7 @@ class SweepSummary:
     fingerprint: str
     total: int
     skipped: int  # already finished before this run
-    ran: int
+    ran: int  # episodes simulated in this run
     failed: int  # episodes recorded as 'diverged' or 'error:*' in this run
     interrupted: bool
     wall_s: float
@@ -78,6 +79,7 @@ class SweepSummary:
     criterion: str = "both"  # survival | capacity | both: what this run measured
     capacity: dict[str, Any] | None = None  # run_capacity's info (jobs, ran, reused, errors, wall s)
     fatigue: Any = None  # DataFrame: fatigue_table of the episodes (times to failure), None without fatigue
+    shared: int = 0  # episodes stored in this run from an identical episode's simulation (sharing)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -87,6 +89,7 @@ class SweepSummary:
             "total": self.total,
             "skipped": self.skipped,
             "ran": self.ran,
+            "shared": self.shared,
             "failed": self.failed,
             "retried": self.retried,
             "errored": self.errored,
@@ -123,6 +126,7 @@ def run_sweep(
     consolidate_every_s: float = CONSOLIDATE_EVERY_S,
     criterion: str | None = None,
     healthy_fn: str | Callable | None = None,
+    episode_cache: str | os.PathLike | None = None,
 ) -> SweepSummary:
     """Run every episode of `experiment` not yet stored in `out_dir`, storing each as it ends.
 
@@ -136,6 +140,12 @@ def run_sweep(
                 episode), 'both'; default the experiment's `criterion` (default both)
     healthy_fn  'module:function' or a function (EpisodeConfig) -> capacity.HealthyMotion; default
                 capacity.record_healthy (tests swap in a synthetic motion)
+    episode_cache  a directory where finished results are kept by what they simulate, for later
+                sweeps (`make reproduce-thesis` shares one among its experiments)
+
+    Episodes that simulate the same thing (every target's 100 % episode of a seed) are simulated
+    once and the result stored under each of their ids (deficit.experiments.sharing; with the
+    simulation's episode function only).
 
     On resume, stored episodes are checked against the plan and their traces' sha256
     (`verified_rows`): the ones that fail are set aside in rejected/ and run again, as are
@@ -192,6 +202,7 @@ def run_sweep(
     if fn_ref == DEFAULT_EPISODE_FN:
         preflight(plan, character)
     files = files_hashes(plan, character)
+    sharing = EpisodeSharing(enabled=fn_ref == DEFAULT_EPISODE_FN, cache_dir=episode_cache, files=files)
     check_output_dir(out)
     check_dir(out, plan, files)  # before the lock file is created: a refused directory stays untouched
     with dir_lock(out):
@@ -225,8 +236,30 @@ def run_sweep(
         last_consolidate = [time.monotonic()]
         streams: list = []
 
-        def run_batch(batch) -> None:
+        def record(result, err, simulated: bool) -> None:
             nonlocal ran, n_done, failed, sim_time
+            rec = store_result(out, result, err, plan.groups)
+            rows[result.episode_id] = rec
+            n_done += 1
+            if simulated:
+                ran += 1
+                sim_time += float(result.sim_time_s or 0.0)
+            reason = result.fall_reason
+            if reason == REASON_DIVERGED or reason.startswith(REASON_ERROR_PREFIX):
+                failed += 1
+                errors.append((result.episode_id, f"{reason}: {err.strip().splitlines()[-1] if err else ''}"))
+            if progress:
+                progress(n_done, total, rec)
+            if time.monotonic() - last_consolidate[0] > consolidate_every_s:
+                write_tables(out, plan.configs, plan.groups, rows, tolerate_rate=rate,
+                             reserve_tolerance=reserve_tol, capacity_contacts=cap_contacts,
+                             capacity_source=cap_source)
+                last_consolidate[0] = time.monotonic()
+
+        def run_batch(batch) -> None:
+            batch, ready = sharing.split(batch)  # one simulation per physics; cached results at once
+            for _cfg, result, err in ready:
+                record(result, err, simulated=False)
             if not batch:
                 return
             if scheduler is not None:
@@ -238,22 +271,9 @@ def run_sweep(
             streams.append(stream)
             try:
                 for cfg, result, err in stream:
-                    rec = store_result(out, result, err, plan.groups)
-                    rows[result.episode_id] = rec
-                    ran += 1
-                    n_done += 1
-                    sim_time += float(result.sim_time_s or 0.0)
-                    reason = result.fall_reason
-                    if reason == REASON_DIVERGED or reason.startswith(REASON_ERROR_PREFIX):
-                        failed += 1
-                        errors.append((result.episode_id, f"{reason}: {err.strip().splitlines()[-1] if err else ''}"))
-                    if progress:
-                        progress(n_done, total, rec)
-                    if time.monotonic() - last_consolidate[0] > consolidate_every_s:
-                        write_tables(out, plan.configs, plan.groups, rows, tolerate_rate=rate,
-                                     reserve_tolerance=reserve_tol, capacity_contacts=cap_contacts,
-                                     capacity_source=cap_source)
-                        last_consolidate[0] = time.monotonic()
+                    record(result, err, simulated=True)
+                    for _twin, twin_result, twin_err in sharing.finished(cfg, result, err):
+                        record(twin_result, twin_err, simulated=False)
             finally:
                 stream.close()  # stops the workers now, not when the traceback is freed
                 streams.remove(stream)
@@ -305,6 +325,7 @@ def run_sweep(
             complete = ((complete_survival or not survival) and (complete_capacity or not capacity))
             run_info["end_time"] = utc_now()
             run_info["ran"] = ran
+            run_info["shared"] = sharing.shared  # stored from an identical episode's simulation
             run_info["errored"] = n_errored
             run_info["status"] = "interrupted" if interrupted else ("complete" if complete else "incomplete")
             manifest["end_time"] = run_info["end_time"]
@@ -334,6 +355,7 @@ def run_sweep(
         errored=n_errored,
         complete=complete,
         ran=ran,
+        shared=sharing.shared,
         failed=failed,
         interrupted=interrupted,
         wall_s=time.perf_counter() - t_start,

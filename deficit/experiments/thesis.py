@@ -356,6 +356,7 @@ def thesis_demand(out: Path, names: list[str], seeds: int | None = None, demand_
     return table
 
 
+SHARED_EPISODES_DIR = "shared_episodes"  # OUT/shared_episodes/: results by what they simulate (sharing)
 CLIP_CAPACITY_FILE = "clip_capacity.json"  # OUT/clip_capacity.json: the capacity criterion on the clips
 CLIP_CAPACITY_VERSION = 1
 
@@ -484,7 +485,8 @@ def reproduce(out: str | os.PathLike = "results/thesis", workers: int = 2, seeds
             exp = apply_overrides(exp, refine=refine)
         t1 = time.perf_counter()
         cb = (lambda done, total, row, n=n: print(f"\r{n}: {done}/{total} episodes", end="", flush=True)) if progress else None
-        run_sweep(exp, out / n, workers=workers, progress=cb)
+        # the experiments of a clip share its healthy episodes: simulated once per seed (sharing)
+        run_sweep(exp, out / n, workers=workers, progress=cb, episode_cache=out / SHARED_EPISODES_DIR)
         if progress:
             print(f"  ({time.perf_counter() - t1:.0f} s)")
     t1 = time.perf_counter()

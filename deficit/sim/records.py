@@ -94,6 +94,11 @@ REASON_ERROR_PREFIX = "error:"  # no outcome: see deficit.experiments.tolerance.
 # Episode configuration
 
 
+# EpisodeConfig fields that name what was weakened and how, not what is simulated (the strength
+# dict carries the scales): `EpisodeConfig.physics_id` leaves them out
+LABEL_FIELDS = ("target", "side", "level")
+
+
 @dataclass
 class EpisodeConfig:
     """Everything one episode needs; its `episode_id()` names its result files.
@@ -183,6 +188,20 @@ class EpisodeConfig:
         for k, v in ident.items():
             d[k] = str(v)
         return d
+
+    def physics_id(self) -> str:
+        """Hash (16 hex digits) of what the simulation reads: `identity_dict` without the fields that
+        only label the episode (LABEL_FIELDS: target, side, level) and without strength entries of
+        1.0 (full strength is no deficit: `Character.strength_vector` leaves unlisted muscles at 1).
+
+        Episodes with the same physics_id give the same result but for their identity fields: every
+        target's 100 % episodes of a seed are one simulation (a sweep runs it once and shares it:
+        deficit.experiments.sharing)."""
+        d = self.identity_dict()
+        for k in LABEL_FIELDS:
+            d.pop(k, None)
+        d["strength"] = {k: v for k, v in d["strength"].items() if v != 1.0}
+        return stable_hash(d)[:16]
 
     def episode_id(self) -> str:
         """Stable short hash (16 hex digits) of the resolved config (`identity_dict`).
