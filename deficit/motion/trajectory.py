@@ -124,11 +124,19 @@ class ReferenceTrajectory:
         u = f - i0
         uc = u[:, None]
         pos = (1 - uc) * self.root_pos[i0] + uc * self.root_pos[i1] + cycles[:, None] * self.cycle_offset_m
-        quat = quat_slerp_rows(self.root_quat[i0], self.root_quat[i1], u)
+        # the root's and every ball joint's rotations in one slerp over their stacked rows (row-wise
+        # operations: each row the bits of its own slerp; issue 18, the recorder's 0.7 ms per frame)
+        quats = [self.root_quat] + [q for q in self.joint_q.values() if q.ndim == 2]
+        n = len(u)
+        s = quat_slerp_rows(np.concatenate([q[i0] for q in quats]), np.concatenate([q[i1] for q in quats]),
+                            np.tile(u, len(quats)))
+        quat = s[:n]
         joints = {}
+        k = 1
         for name, q in self.joint_q.items():
             if q.ndim == 2:
-                joints[name] = quat_slerp_rows(q[i0], q[i1], u)
+                joints[name] = s[k * n:(k + 1) * n]
+                k += 1
             else:
                 joints[name] = np.asarray((1 - u) * q[i0] + u * q[i1], dtype=float)
         return pos, quat, joints
