@@ -200,7 +200,8 @@ def test_motion_capacity_cli_json_and_bad_input():
 @pytest.mark.slow
 def test_thesis_clip_capacity_of_the_walk_experiments_is_cached(tmp_path, monkeypatch):
     """The thesis reproduction's capacity column on the clips (deficit.experiments.thesis): one row per
-    walk_each target on its planned levels, stored and reused (~35 s, then nothing recomputed)."""
+    walk_each target on its planned levels, stored and reused (~35 s, then nothing recomputed), the same in two
+    worker processes."""
     import deficit.experiments.clip_capacity as CC
     from deficit.experiments.thesis import CLIP_CAPACITY_FILE, thesis_clip_capacity
 
@@ -215,6 +216,10 @@ def test_thesis_clip_capacity_of_the_walk_experiments_is_cached(tmp_path, monkey
 
     monkeypatch.setattr(CC, "clip_motion", no_recompute)
     assert thesis_clip_capacity(tmp_path, ["walk_each"]) == json.loads(json.dumps(r))
+    # in two worker processes (as make reproduce-thesis runs it): the same numbers, job by job
+    monkeypatch.undo()
+    two = thesis_clip_capacity(tmp_path / "two", ["walk_each"], workers=2)
+    assert json.loads(json.dumps(two)) == json.loads(json.dumps(r))  # (JSON's NaN is one object: NaN rows compare)
 
 
 def test_sweep_capacity_source_clip_matches_motion_capacity(tmp_path, humanoid):

@@ -124,3 +124,27 @@ def test_the_label_fields_are_not_read_by_the_simulation(field):
 
     src = inspect.getsource(episode)
     assert f"config.{field}" not in src and f"cfg.{field}" not in src
+
+
+def test_memo_keeps_a_recording_per_physics_in_the_cache(tmp_path):
+    """The capacity criterion's healthy motion: recorded once for every experiment of a clip."""
+    calls = []
+
+    def record(config):
+        calls.append(config.target)
+        return {"frames": [1.0, 2.0], "target_seen": config.target}
+
+    a = EpisodeConfig(motion="balance", target="a", level=1.0)
+    b = dataclasses.replace(a, target="b")
+    first = EpisodeSharing(cache_dir=tmp_path).memo("healthy-episode", record)
+    assert first(a)["target_seen"] == "a" and calls == ["a"]
+    later = EpisodeSharing(cache_dir=tmp_path).memo("healthy-episode", record)
+    assert later(b)["frames"] == [1.0, 2.0] and calls == ["a"]  # served, not recorded again
+    assert later(dataclasses.replace(a, seed=1)) and calls == ["a", "a"]  # another seed is another physics
+    assert EpisodeSharing().memo("healthy-episode", record) is record  # no cache directory: the function itself
+    # only healthy episodes are kept for other sweeps
+    sh = EpisodeSharing(cache_dir=tmp_path / "c")
+    weak = EpisodeConfig(motion="balance", target="a", level=0.4, strength={"soleus_medial_r": 0.4})
+    sh.split([weak])
+    sh.finished(weak, EpisodeResult.for_config(weak, effort=1.0), "")
+    assert not list((tmp_path / "c").glob("*.pkl"))

@@ -492,7 +492,7 @@ def run_capacity(out, configs: Sequence[EpisodeConfig], *, healthy_fn: HealthyFn
                  progress: Callable[[int, int], None] | None = None,
                  contacts: str = "redistribute", refine: float | None = None,
                  reserve_tolerance: float = DEFAULT_RESERVE_TOLERANCE,
-                 source: str = DEFAULT_CAPACITY_SOURCE) -> dict[str, Any]:
+                 source: str = DEFAULT_CAPACITY_SOURCE, sharing=None) -> dict[str, Any]:
     """Compute every capacity job of `configs` not yet stored under out/capacity/ (resumable: each
     job's rows are written atomically as they are solved; a healthy episode is re-simulated once for
     all jobs that share it, and only when a job misses a level). A job that raises is stored with its
@@ -505,6 +505,9 @@ def run_capacity(out, configs: Sequence[EpisodeConfig], *, healthy_fn: HealthyFn
     deterministic and the reserve grows as strength falls (module docstring), so the bisection is exact:
     the level where reserve_rms crosses the tolerance lies between the two refined thresholds. Nothing
     is refined for a job that fails at 100 % or never fails down to its lowest planned level.
+
+    sharing (a sweep's deficit.experiments.sharing.EpisodeSharing): the healthy motions are kept in its
+    cache directory, if it has one, for the other experiments of the clip.
 
     Returns {"jobs", "ran", "reused", "refined" (levels bisection added in this run), "errors":
     [(target, message)], "healthy_wall_s", "solve_wall_s"}."""
@@ -520,6 +523,8 @@ def run_capacity(out, configs: Sequence[EpisodeConfig], *, healthy_fn: HealthyFn
             from deficit.experiments.clip_capacity import clip_healthy as healthy_fn
         else:
             healthy_fn = record_healthy
+    if sharing is not None:  # a sweep's EpisodeSharing: the healthy motions kept in its cache, if it has one
+        healthy_fn = sharing.memo(f"healthy-{source}", healthy_fn)
     root = Path(out) / CAPACITY_DIR
     root.mkdir(parents=True, exist_ok=True)
     remove_temp_files(root)

@@ -109,7 +109,7 @@ def _limit_threads() -> None:
 
 
 @contextlib.contextmanager
-def _single_thread_env():
+def single_thread_env():
     """The environment a spawned worker starts with: one BLAS/OpenMP/numba thread. It must be
     set before the child starts, since the child imports numpy before any of our code runs."""
     saved = {v: os.environ.get(v) for v in THREAD_ENV}
@@ -158,7 +158,7 @@ class _Slot:
     def __init__(self, ctx, fn_ref: str):
         self.parent, child = ctx.Pipe()
         self.proc = ctx.Process(target=_worker_main, args=(child, fn_ref), daemon=True)
-        with _single_thread_env():
+        with single_thread_env():
             self.proc.start()
         child.close()
         self.ready = False

@@ -4,8 +4,8 @@ A sweep's episodes are named by what is weakened (target, side, level), but at 1
 of a seed is the same simulation: nothing is weakened (`EpisodeConfig.physics_id` leaves the labels
 and the full-strength entries out). `make reproduce-thesis` sweeps eleven experiments on three
 clips, so of its 600 grid episodes 110 are at 100 % and only 30 differ (3 clips x 10 seeds): the
-healthy episodes, the longest of every sweep (they survive to the end), were a fifth of its
-episode time.
+healthy episodes, the longest of every sweep (they survive to the end), were a quarter of the
+episode time of its 3-seed run (142 of 547 s, 36 episodes of which 9 differ).
 
 `EpisodeSharing` splits a batch into the episodes to simulate (one per physics_id) and the twins
 that wait for them; a twin's result is its representative's with the twin's identity fields
@@ -13,7 +13,8 @@ that wait for them; a twin's result is its representative's with the twin's iden
 is deterministic in its config (tests/test_sharing.py checks it on real episodes). With a cache
 directory (the thesis passes one to all its sweeps), finished results are also kept there by
 physics_id and the hash of the files the sweep reads (model, clips, policies), and reused by any
-later sweep. Only the simulation's own episode function is shared: another (a test's fake) may
+later sweep: the healthy ones only (nothing weakened), which are what other experiments of a clip
+share, with the capacity criterion's healthy recordings (`memo`). Only the simulation's own episode function is shared: another (a test's fake) may
 read the labels. Episodes that end in error:* are neither shared with a later batch nor cached
 (their twins get the same error and are retried with them).
 """
@@ -22,13 +23,18 @@ from __future__ import annotations
 import copy
 import pickle
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Callable, Sequence
 
 from deficit.experiments.fileio import atomic_write_bytes, remove_temp_files
 from deficit.experiments.tolerance import is_error_reason
 from deficit.sim.records import EpisodeConfig, EpisodeResult, stable_hash
 
 CACHE_VERSION = 1
+
+
+def _healthy(config: EpisodeConfig) -> bool:
+    """Nothing weakened: the episodes other sweeps of the clip share (what the cache keeps)."""
+    return all(v == 1.0 for v in config.strength.values())
 
 
 class EpisodeSharing:
@@ -79,22 +85,41 @@ class EpisodeSharing:
             return []
         pid = config.physics_id()
         twins = self._waiting.pop(pid, [])
-        if self.cache_dir is not None and not is_error_reason(result.fall_reason):
+        if self.cache_dir is not None and not is_error_reason(result.fall_reason) and _healthy(config):
             atomic_write_bytes(self._path(pid), pickle.dumps((result, err), protocol=pickle.HIGHEST_PROTOCOL))
         self.shared += len(twins)
         return [self._twin((result, err), c) for c in twins]
 
     def _load(self, pid: str) -> tuple[EpisodeResult, str] | None:
-        if self.cache_dir is None:
-            return None
-        path = self._path(pid)
+        hit = self._read(self._path(pid)) if self.cache_dir is not None else None
+        return hit if isinstance(hit, tuple) and len(hit) == 2 and isinstance(hit[0], EpisodeResult) else None
+
+    @staticmethod
+    def _read(path: Path):
         if not path.is_file():
             return None
         try:
-            result, err = pickle.loads(path.read_bytes())
-        except Exception:  # noqa: BLE001 (an unreadable entry is simulated again and rewritten)
+            return pickle.loads(path.read_bytes())
+        except Exception:  # noqa: BLE001 (an unreadable entry is computed again and rewritten)
             return None
-        return (result, err) if isinstance(result, EpisodeResult) else None
+
+    def memo(self, kind: str, fn: Callable[[EpisodeConfig], Any]) -> Callable[[EpisodeConfig], Any]:
+        """`fn` (EpisodeConfig -> a deterministic recording of it, e.g. the capacity criterion's healthy
+        motion) kept in the cache by `kind` and physics_id: every experiment of a clip re-simulated the
+        same healthy episode for its capacity jobs. Without a cache directory: `fn` itself."""
+        if self.cache_dir is None:
+            return fn
+
+        def cached(config: EpisodeConfig):
+            path = self.cache_dir / f"{kind}-{config.physics_id()}-{self._files}.pkl"
+            hit = self._read(path)
+            if hit is not None:
+                return hit
+            out = fn(config)
+            atomic_write_bytes(path, pickle.dumps(out, protocol=pickle.HIGHEST_PROTOCOL))
+            return out
+
+        return cached
 
     @staticmethod
     def _twin(hit: tuple[EpisodeResult, str], config: EpisodeConfig) -> tuple:

@@ -305,7 +305,8 @@ def run_sweep(
 
                 hf = None if healthy_fn is None else resolve_ref(healthy_fn)
                 cap_info = run_capacity(out, plan.configs, healthy_fn=hf, contacts=cap_contacts, refine=cap_refine,
-                                        reserve_tolerance=reserve_tol, source=cap_source)
+                                        reserve_tolerance=reserve_tol, source=cap_source,
+                                        sharing=sharing if hf is None else None)
                 run_info["capacity"] = {k: v for k, v in cap_info.items() if k != "errors"} | {
                     "errors": len(cap_info["errors"])}
         except KeyboardInterrupt:

@@ -361,14 +361,30 @@ CLIP_CAPACITY_FILE = "clip_capacity.json"  # OUT/clip_capacity.json: the capacit
 CLIP_CAPACITY_VERSION = 1
 
 
-def thesis_clip_capacity(out: Path, names: list[str], character=None) -> dict:
+_CLIP_HEALTHY: dict = {}  # (model, motion) -> the clip's healthy motion at calibration 1, per process (clip jobs)
+
+
+def _clip_job(model: str, motion: str, target: str, side: str, levels: list, muscles: list, character=None) -> dict:
+    """One (motion, target, side) of `thesis_clip_capacity`, in this process or a worker."""
+    from deficit.experiments.clip_capacity import clip_capacity, clip_motion
+    from deficit.experiments.plan import load_character
+
+    character = character or load_character(model)
+    if (model, motion) not in _CLIP_HEALTHY:
+        _CLIP_HEALTHY.clear()  # one clip's inverse dynamics in memory at a time (jobs come by clip)
+        _CLIP_HEALTHY[model, motion] = clip_motion(motion, character, calibration=1.0)
+    healthy = _CLIP_HEALTHY[model, motion]
+    return clip_capacity(motion, character, target, side, levels, 1.0, healthy=healthy, muscles=muscles)
+
+
+def thesis_clip_capacity(out: Path, names: list[str], character=None, workers: int = 1) -> dict:
     """The capacity criterion on each experiment's clip itself at human strength (calibration 1;
     deficit.experiments.clip_capacity, `deficit motion capacity`): {"exp" or "exp:target": clip_capacity's
     result} for every (motion, target, side) the experiments sweep, on their planned levels. No controller
     and no episode: the yardstick the survival and episode-capacity columns are read against. Stored in
-    OUT/clip_capacity.json and reused while the plans and the files they read are unchanged."""
+    OUT/clip_capacity.json and reused while the plans and the files they read are unchanged. With
+    `workers` > 1 the jobs run in that many processes (each job is deterministic; the humanoid only)."""
     from deficit.experiments.capacity import capacity_jobs
-    from deficit.experiments.clip_capacity import clip_capacity, clip_motion
     from deficit.experiments.config import load_experiment
     from deficit.experiments.fileio import atomic_write_json, read_json
     from deficit.experiments.plan import expand, load_character
@@ -382,19 +398,26 @@ def thesis_clip_capacity(out: Path, names: list[str], character=None) -> dict:
         for k, v in files_hashes(plan, character).items():
             files.setdefault(k, {}).update(v)
         js = capacity_jobs(plan.configs)
-        jobs += [(n if len(js) == 1 else f"{n}:{j.target}", j) for j in js]
+        jobs += [(n if len(js) == 1 else f"{n}:{j.target}", j, exp.model) for j in js]
     key = {"version": CLIP_CAPACITY_VERSION, "files": files,
-           "jobs": [[k, j.motion, j.target, j.side, list(j.muscles), list(j.levels)] for k, j in jobs]}
+           "jobs": [[k, j.motion, j.target, j.side, list(j.muscles), list(j.levels)] for k, j, _m in jobs]}
     path = Path(out) / CLIP_CAPACITY_FILE
     cached = read_json(path) if path.is_file() else None
     if isinstance(cached, dict) and cached.get("key") == key:
         return cached["results"]
-    healthy, results = {}, {}
-    for k, j in jobs:
-        if j.motion not in healthy:
-            healthy[j.motion] = clip_motion(j.motion, character, calibration=1.0)
-        results[k] = clip_capacity(j.motion, character, j.target, j.side, j.levels, 1.0,
-                                   healthy=healthy[j.motion], muscles=j.muscles)
+    args = [(m, j.motion, j.target, j.side, list(j.levels), list(j.muscles)) for _k, j, m in jobs]
+    if workers > 1 and len(jobs) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        from deficit.experiments.executors import single_thread_env
+
+        with single_thread_env(), ProcessPoolExecutor(max_workers=min(workers, len(jobs)),
+                                                      mp_context=mp.get_context("spawn")) as pool:
+            outs = list(pool.map(_clip_job, *zip(*args)))
+    else:
+        outs = [_clip_job(*a, character=character) for a in args]
+    results = {k: r for (k, _j, _m), r in zip(jobs, outs)}
     atomic_write_json(path, {"key": key, "results": results})
     return results
 
@@ -495,7 +518,7 @@ def reproduce(out: str | os.PathLike = "results/thesis", workers: int = 2, seeds
     if progress:
         print(f"strength-to-demand (healthy episodes): {t_demand:.0f} s")
     t1 = time.perf_counter()
-    clip = (clip_fn or thesis_clip_capacity)(out, names)
+    clip = clip_fn(out, names) if clip_fn else thesis_clip_capacity(out, names, workers=workers)
     if progress:
         print(f"capacity criterion on the clips (calibration 1): {time.perf_counter() - t1:.0f} s")
     all_dir = merge(out, names)
