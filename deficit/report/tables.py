@@ -377,6 +377,7 @@ def compensation_deltas(results: Results) -> tuple[pd.DataFrame, str]:
     base_levels = {m: baseline_level(ep, m) for m in ep["motion"].unique()}
     weak = ep[ep["level"] < ep["motion"].map(base_levels) - 1e-9]
     records: list[dict] = []
+    parts: list[pd.DataFrame] = []  # one frame per weakened episode, its muscles as rows
 
     @lru_cache(maxsize=16)
     def baseline_trace(episode_id: str):
@@ -392,17 +393,17 @@ def compensation_deltas(results: Results) -> tuple[pd.DataFrame, str]:
             continue
         cols = [c for c in muscle_columns(trace) if c in btrace.columns]
         t_end = min(float(trace["time_s"].max()), float(btrace["time_s"].max()))
-        now = windowed_means(trace, t_end, cols)
-        then = windowed_means(btrace, t_end, cols)
+        now = windowed_means(trace, t_end, cols).to_numpy()
+        then = windowed_means(btrace, t_end, cols).to_numpy()
         weakened = set(split_muscles(row["muscles"]))
-        for m in cols:
-            records.append({
-                "motion": row["motion"], "target": row["target"], "side": row["side"],
-                "level": row["level"], "seed": row["seed"], "muscle": m,
-                "weakened": m in weakened, "baseline_mean": then[m], "delta": now[m] - then[m],
-            })
-    if records:
-        return pd.DataFrame(records), "muscle"
+        n = len(cols)
+        parts.append(pd.DataFrame({
+            "motion": [row["motion"]] * n, "target": [row["target"]] * n, "side": [row["side"]] * n,
+            "level": [row["level"]] * n, "seed": [row["seed"]] * n, "muscle": cols,
+            "weakened": [m in weakened for m in cols], "baseline_mean": then, "delta": now - then,
+        }))
+    if parts:
+        return pd.concat(parts, ignore_index=True), "muscle"
 
     # No traces: fall back on the per-group mean activations of the episode table.
     groups = [c[len("act_mean__"):] for c in ep.columns if c.startswith("act_mean__")]
