@@ -370,6 +370,25 @@ def test_missing_clip_is_refused_before_any_episode(tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+def test_kept_workers_run_several_sweeps_with_the_same_results(tmp_path):
+    """executors.LocalWorkers: the thesis's sweeps share their worker processes (started once); the
+    results are those of fresh workers, and a sweep given the pool leaves it running."""
+    from deficit.experiments.executors import LocalWorkers
+
+    exp = make_exp(seeds=2)
+    fresh = run_sweep(exp, tmp_path / "fresh", episode_fn=FAKE, character=FakeCharacter(), workers=2)
+    with LocalWorkers(FAKE) as pool:
+        a = run_sweep(make_exp(seeds=1, levels=[1.0, 0.5]), tmp_path / "a", episode_fn=FAKE,
+                      character=FakeCharacter(), workers=2, pool=pool)
+        pids = [s.proc.pid for s in pool.slots]
+        assert a.ran == 4 and len(pids) == 2 and all(s.proc.is_alive() for s in pool.slots)
+        b = run_sweep(exp, tmp_path / "b", episode_fn=FAKE, character=FakeCharacter(), workers=2, pool=pool)
+        assert [s.proc.pid for s in pool.slots] == pids and pool.started == 2  # the same two processes
+    assert not pool.slots  # closed
+    pd.testing.assert_frame_equal(numbers(fresh.episodes), numbers(b.episodes))
+    assert (fresh.episodes.trace_sha256 == b.episodes.trace_sha256).all()
+
+
 def test_two_workers_and_dask_give_identical_results(tmp_path):
     distributed = pytest.importorskip("distributed")
     exp = make_exp(seeds=2)

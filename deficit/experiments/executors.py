@@ -177,6 +177,51 @@ class _Slot:
             self.parent.close()
 
 
+class LocalWorkers:
+    """Worker processes kept for several batches (`run_local(..., pool=...)`): a sweep's grid and its
+    refinement rounds, or every sweep of `make reproduce-thesis`, start their workers once (each start
+    is an interpreter, the imports and the compiled kernels: ~2 s of CPU) and keep their per-process
+    caches (resampled clips). A worker only ever runs one episode at a time, so what it ran before
+    changes nothing in an episode (tests/test_sweep.py compares with fresh workers). Close it (or use
+    it as a context manager) to stop them."""
+
+    def __init__(self, fn_ref: str):
+        import multiprocessing as mp
+
+        self.fn_ref = fn_ref
+        self.ctx = mp.get_context("spawn")
+        self.slots: list[_Slot] = []
+        self.started = 0  # worker processes started in all (respawns included)
+
+    def take(self, n: int) -> list["_Slot"]:
+        """The first n workers, started if there are fewer."""
+        while len(self.slots) < n:
+            self.slots.append(self.new_slot())
+        return self.slots[:n]
+
+    def new_slot(self) -> "_Slot":
+        self.started += 1
+        return _Slot(self.ctx, self.fn_ref)
+
+    def replace(self, old: "_Slot", new: "_Slot") -> None:
+        self.slots = [new if s is old else s for s in self.slots]
+
+    def discard(self, slot: "_Slot") -> None:
+        slot.stop()
+        self.slots = [s for s in self.slots if s is not slot]
+
+    def close(self) -> None:
+        for s in self.slots:
+            s.stop()
+        self.slots = []
+
+    def __enter__(self) -> "LocalWorkers":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 def run_local(
     configs: Sequence[EpisodeConfig],
     fn_ref: str,
@@ -186,22 +231,31 @@ def run_local(
     groups_full: Mapping[str, Sequence[str]] | None = None,
     timeout_s: float | None = None,
     on_ready: Callable[[], None] | None = None,
+    pool: LocalWorkers | None = None,
 ):
     """Run configs in `workers` spawned processes; yields (config, result, error) as they finish.
 
     A worker that dies (segfault, OOM kill) or exceeds `timeout_s` records its episode as
-    'error:WorkerDied' / 'error:Timeout' and is replaced."""
-    import multiprocessing as mp
+    'error:WorkerDied' / 'error:Timeout' and is replaced. With `pool` (for `fn_ref`), its workers are
+    used and stay running afterwards, except those stopped in the middle of an episode (an interrupt)."""
     from multiprocessing.connection import wait
 
-    ctx = mp.get_context("spawn")
+    if pool is not None and pool.fn_ref != fn_ref:
+        raise ValueError(f"run_local: the pool runs {pool.fn_ref}, not {fn_ref}")
+    own = pool is None
+    if own:
+        pool = LocalWorkers(fn_ref)
     todo = deque(configs)
     n = max(1, min(workers, len(todo)))
-    slots = [_Slot(ctx, fn_ref) for _ in range(n)]
+    slots = pool.take(n)
     respawns = 0
     announced = False
     try:
         while todo or any(s.config is not None for s in slots):
+            if not announced and all(x.ready for x in slots):  # workers kept from an earlier batch
+                announced = True
+                if on_ready:
+                    on_ready()
             for s in slots:
                 if s.ready and s.config is None and todo:
                     s.config = todo.popleft()
@@ -248,11 +302,15 @@ def run_local(
                     respawns += 1
                     if respawns > 10 * n + len(configs):
                         raise SweepError("workers keep dying; giving up")
-                    slots[i] = _Slot(ctx, fn_ref)
+                    slots[i] = pool.new_slot()
+                    pool.replace(s, slots[i])
     finally:
         for s in slots:
             s.config = None if not s.proc.is_alive() else s.config
-            s.stop()
+            if own or s.config is not None or not s.proc.is_alive():
+                pool.discard(s)  # (a worker stopped in the middle of an episode is not reused)
+        if own:
+            pool.close()
 
 
 def _dask_client(scheduler):

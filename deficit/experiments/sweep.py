@@ -29,7 +29,7 @@ from deficit import __version__
 from deficit.experiments.checks import verified_rows
 from deficit.experiments.config import Experiment
 from deficit.experiments.errors import SweepError
-from deficit.experiments.executors import DEFAULT_EPISODE_FN, episode_fn_ref, run_dask, run_local
+from deficit.experiments.executors import DEFAULT_EPISODE_FN, LocalWorkers, episode_fn_ref, run_dask, run_local
 from deficit.experiments.fatigue import fatigue_table, is_reference, split_reference, with_references
 from deficit.experiments.fileio import atomic_write_json, read_json, remove_temp_files
 from deficit.experiments.layout import MANIFEST, PARTS_DIR, PLAN, REJECTED_DIR, TRACES_DIR
@@ -127,6 +127,7 @@ def run_sweep(
     criterion: str | None = None,
     healthy_fn: str | Callable | None = None,
     episode_cache: str | os.PathLike | None = None,
+    pool: LocalWorkers | None = None,
 ) -> SweepSummary:
     """Run every episode of `experiment` not yet stored in `out_dir`, storing each as it ends.
 
@@ -142,6 +143,9 @@ def run_sweep(
                 capacity.record_healthy (tests swap in a synthetic motion)
     episode_cache  a directory where finished results are kept by what they simulate, for later
                 sweeps (`make reproduce-thesis` shares one among its experiments)
+    pool        local worker processes to use and leave running (executors.LocalWorkers; the thesis
+                keeps one for all its sweeps); default: the sweep starts its own once, for its grid
+                and every refinement round, and stops them at the end
 
     Episodes that simulate the same thing (every target's 100 % episode of a seed) are simulated
     once and the result stored under each of their ids (deficit.experiments.sharing; with the
@@ -267,7 +271,7 @@ def run_sweep(
                                   on_ready=mark_ready)
             else:
                 stream = run_local(batch, fn_ref, workers, traces=traces, groups_full=plan.groups_full,
-                                   timeout_s=episode_timeout_s, on_ready=mark_ready)
+                                   timeout_s=episode_timeout_s, on_ready=mark_ready, pool=workers_pool)
             streams.append(stream)
             try:
                 for cfg, result, err in stream:
@@ -279,6 +283,9 @@ def run_sweep(
                 streams.remove(stream)
 
         cap_info = None
+        # (a pool of another episode function's workers is not this sweep's: it starts its own)
+        own_pool = scheduler is None and (pool is None or pool.fn_ref != fn_ref)
+        workers_pool = LocalWorkers(fn_ref) if own_pool else pool
         try:
             run_batch(todo)
             while refine:  # bisection rounds: each adds the midpoints' episodes to the plan, then runs them
@@ -315,6 +322,8 @@ def run_sweep(
         finally:
             for stream in list(streams):
                 stream.close()
+            if own_pool:
+                workers_pool.close()
             t_end = time.perf_counter()
             df, tol = write_tables(out, plan.configs, plan.groups, rows, finalize=True, tolerate_rate=rate,
                                    reserve_tolerance=reserve_tol, capacity_contacts=cap_contacts,

@@ -492,6 +492,7 @@ def reproduce(out: str | os.PathLike = "results/thesis", workers: int = 2, seeds
     the healthy episodes of the strength-to-demand table, `clip_fn` (out, names -> thesis_clip_capacity-like
     dict) the capacity criterion on the clips (tests)."""
     from deficit.experiments.config import apply_overrides, load_experiment
+    from deficit.experiments.executors import DEFAULT_EPISODE_FN, LocalWorkers
     from deficit.experiments.sweep import run_sweep
 
     t0 = time.perf_counter()
@@ -500,18 +501,20 @@ def reproduce(out: str | os.PathLike = "results/thesis", workers: int = 2, seeds
     names = sorted(p.stem for p in EXPERIMENT_DIR.glob("*.yaml"))
     if only:
         names = [n for n in names if n in only]
-    for n in names:
-        exp = load_experiment(EXPERIMENT_DIR / f"{n}.yaml")
-        if seeds is not None:
-            exp = apply_overrides(exp, seeds=seeds)
-        if refine is not None:
-            exp = apply_overrides(exp, refine=refine)
-        t1 = time.perf_counter()
-        cb = (lambda done, total, row, n=n: print(f"\r{n}: {done}/{total} episodes", end="", flush=True)) if progress else None
-        # the experiments of a clip share its healthy episodes: simulated once per seed (sharing)
-        run_sweep(exp, out / n, workers=workers, progress=cb, episode_cache=out / SHARED_EPISODES_DIR)
-        if progress:
-            print(f"  ({time.perf_counter() - t1:.0f} s)")
+    with LocalWorkers(DEFAULT_EPISODE_FN) as pool:  # one set of worker processes for every sweep
+        for n in names:
+            exp = load_experiment(EXPERIMENT_DIR / f"{n}.yaml")
+            if seeds is not None:
+                exp = apply_overrides(exp, seeds=seeds)
+            if refine is not None:
+                exp = apply_overrides(exp, refine=refine)
+            t1 = time.perf_counter()
+            cb = (lambda done, total, row, n=n: print(f"\r{n}: {done}/{total} episodes", end="", flush=True)) if progress else None
+            # the experiments of a clip share its healthy episodes: simulated once per seed (sharing)
+            run_sweep(exp, out / n, workers=workers, progress=cb, episode_cache=out / SHARED_EPISODES_DIR,
+                      pool=pool)
+            if progress:
+                print(f"  ({time.perf_counter() - t1:.0f} s)")
     t1 = time.perf_counter()
     demand = thesis_demand(out, names, seeds, demand_fn)
     t_demand = time.perf_counter() - t1
