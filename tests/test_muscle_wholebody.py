@@ -155,6 +155,43 @@ def test_hop_settings_only_for_clips_with_flight(character):
         assert ref.flight_start[f0] == f0 and air[f0:f1 + 1].all() and (f1 + 1 == ref.n or not air[f1 + 1])
 
 
+def test_hop_timing_follows_the_model_not_the_clock(character):
+    """Hops (option `hop_touchdown`): a model landing before the clip ends its flight there and the rows
+    hold the clip's landing frame until the clock reaches it (no second take-off within that flight); a
+    model still on the ground when the clip's flight begins keeps pushing at the clip's last contact frame
+    for at most takeoff_wait_s, then is in flight as before; a late take-off flies as long as the clip's
+    flight. Measured why (README "muscle_whole_body hops"): by the clock alone the model was in flight,
+    without support rows, with both feet on the ground (residuals of the limit and joint rows 1e7-1e9)."""
+    from deficit.control.registry import make_layer
+
+    lay = make_layer("muscle_whole_body", "jumping_jack", {}, character=character)
+    ref = lay._ensure_ref()
+    lay._air_until, lay._hop, lay._land_hold, lay._wait_hold = -1, None, -1, -1
+    f0 = int(sorted(set(int(f) for f in ref.next_flight if f >= 0))[0])
+    f1 = int(ref.flight_end[f0])
+    # in flight since 5 steps before the clip's flight; a foot touches while the COM descends, mid-flight
+    lay._air_until, lay._hop = f1, (f0 - 5, f0)
+    i = f0 + 10
+    assert lay._hop_airborne(None, 0.3, ref, i, ["right"])  # rising: still in flight
+    assert not lay._hop_airborne(None, -0.3, ref, i, ["right"])  # descending and touching: landed
+    assert lay._hop_clock(i) == f1 + 1 and lay._hop_clock(i + 1) == f1 + 1  # the clip's landing frame, held
+    assert not lay._hop_airborne(None, 0.5, ref, i + 1, [])  # no new flight within the clip's flight
+    assert lay._hop_clock(f1 + 5) == f1 + 5  # the clock has passed the clip's landing: the clip again
+    # a model still on the ground at the clip's flight start (the take-off rule not met): the clip waits
+    lay._air_until, lay._hop, lay._land_hold = -1, None, -1
+    lay._hop_takeoff = lambda *a: False
+    assert not lay._hop_airborne(None, 0.4, ref, f0, ["right", "left"])
+    assert lay._hop_clock(f0) == f0 - 1
+    late = f0 + int(np.ceil(lay.params["takeoff_wait_s"] * ref.hz))
+    assert lay._hop_airborne(None, 0.4, ref, late, ["right", "left"])  # waited long enough: in flight
+    assert lay._hop == (late, f0) and lay._air_until == late + f1 - f0  # as long as the clip's flight
+    assert lay._hop_clock(late) == late
+    # the option off: the clock alone (in flight at the clip's flight start, whatever touches)
+    off = make_layer("muscle_whole_body", "jumping_jack", {"hop_touchdown": False}, character=character)
+    off._air_until, off._hop, off._land_hold, off._wait_hold = -1, None, -1, -1
+    assert off._hop_airborne(None, 0.4, ref, f0, ["right", "left"]) and off._air_until == f1
+
+
 @pytest.mark.slow
 def test_jumping_jack_first_hop_leaves_the_ground_with_activation_dynamics():
     """Issue 16's setting (calibration 1, first-order activation dynamics), the jumping jack's first

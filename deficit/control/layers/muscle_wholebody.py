@@ -111,7 +111,8 @@ class MuscleWholeBodyLayer(TrackingLayer):
                  unload_s: float = 0.2, w_unload: float = 3.0, joint_inertia_weight: bool = False,
                  qdd_max: float | None = None, flight: bool | None = None, takeoff_margin: float = 1.15,
                  takeoff_window_s: float = 0.15, push_window_s: float = 0.4, w_flight_foot: float = 10.0,
-                 flight_foot_kp: float = 200.0, flight_foot_kd: float = 25.0, w_hop_upper: float = 0.3, hop_land_s: float = 0.3,
+                 flight_foot_kp: float = 200.0, flight_foot_kd: float = 25.0, w_hop_upper: float = 0.3, hop_land_s: float = 0.3, hop_touchdown: bool = True,
+                 takeoff_wait_s: float = 0.1,
                  support_lifting: bool = True, walk_com_h_pos: bool = False, heel_off_s: float = 0.25,
                  walk_contact_height_m: float = 0.025, walk_landing: bool = True, **tracking):
         tracking.setdefault("mass_matrix_every", 1)
@@ -138,7 +139,7 @@ class MuscleWholeBodyLayer(TrackingLayer):
                            w_unload=w_unload, joint_inertia_weight=joint_inertia_weight, qdd_max=qdd_max,
                            flight=flight, takeoff_margin=takeoff_margin, takeoff_window_s=takeoff_window_s,
                            push_window_s=push_window_s, w_flight_foot=w_flight_foot, flight_foot_kp=flight_foot_kp, flight_foot_kd=flight_foot_kd,
-                           w_hop_upper=w_hop_upper, hop_land_s=hop_land_s,
+                           w_hop_upper=w_hop_upper, hop_land_s=hop_land_s, hop_touchdown=hop_touchdown, takeoff_wait_s=takeoff_wait_s,
                            support_lifting=support_lifting, walk_com_h_pos=walk_com_h_pos, heel_off_s=heel_off_s,
                            walk_contact_height_m=walk_contact_height_m, walk_landing=walk_landing)
         # settings by the clip's content (walking: a looping clip without flight, the tracking layer's
@@ -172,6 +173,8 @@ class MuscleWholeBodyLayer(TrackingLayer):
         self._foot_links = {sp.bodies[b].index: (s, self.kin.body_index[b]) for s in ("right", "left")
                             for b in self.rig.foot_bodies if b == self.rig.foot[s] or sp.parent_of(b) == self.rig.foot[s]}
         self._air_until = -1  # the model is in flight up to this clip frame (hops)
+        self._land_hold = -1  # landed before the clip: the clip's landing frame, held until the clock reaches it
+        self._wait_hold = -1  # still pushing in the clip's flight: the clip's last contact frame (this step)
         self.bound = False  # set by the coordinator (bind_layer)
         self.problem = None
         self.last_torque = None
@@ -183,6 +186,8 @@ class MuscleWholeBodyLayer(TrackingLayer):
         self.last_torque = None
         self._air_until = -1
         self._hop = None
+        self._land_hold = -1
+        self._wait_hold = -1
 
     # ------------------------------------------------------------------------------------------
     def desired_torques(self, p, body, io, state, t_s: float) -> np.ndarray:
@@ -214,26 +219,63 @@ class MuscleWholeBodyLayer(TrackingLayer):
         """Duration of the clip's flight starting at frame nf (ref.flight_end: its last frame), s."""
         return (ref.flight_end[nf] - nf + 1) / ref.hz
 
-    def _hop_airborne(self, F, vy, ref, i) -> bool:
+    def _hop_airborne(self, F, vy, ref, i, touching=()) -> bool:
         """The model's flight: the clip's flight phase, or, within takeoff_window_s before it while the
         clip's COM rises, as soon as the COM rises at the clip's take-off height above the feet (the legs
         are extended: pushing on with straight legs only keeps the feet on the ground). Held until the
-        clip lands. Remembers (model take-off frame, the clip's flight start frame) in self._hop."""
+        clip lands (or as long as the clip's flight lasts from a late take-off on). Remembers (model
+        take-off frame, the clip's flight start frame) in self._hop.
+
+        Hop timing follows the model, not the clock (option `hop_touchdown`): a model still on the ground
+        when the clip's flight begins keeps pushing, the clip held at its last contact frame, until it
+        takes off by the same rule (at most takeoff_wait_s; self._hop_clock); a model landing before
+        the clip (a foot touching while the COM descends) ends its flight there, the clip held at its
+        landing frame until the clock reaches it. Measured on the jumping jack (README "muscle_whole_body
+        hops"): without these the model, in flight by the clock, pushed its feet on the ground with no
+        support in the model (the limit and joint rows' residuals 1e7-1e9)."""
+        pr = self.params
+        self._wait_hold = -1
         if i <= self._air_until:
+            if pr["hop_touchdown"] and touching and vy < 0.0:
+                self._land_hold = int(ref.flight_end[self._hop[1]]) + 1
+                self._air_until = i - 1
+                return False
             return True
+        if self._land_hold > i:
+            return False  # landed before the clip (still in its flight): no new flight
         if not ref.contacts[i].any():
             f0 = int(ref.flight_start[i])
-            self._air_until, self._hop = int(ref.flight_end[f0]), (i, f0)
+            if pr["hop_touchdown"]:
+                if self._hop is not None and self._hop[1] == f0:
+                    return False  # this flight is flown and landed
+                if touching and i - f0 < pr["takeoff_wait_s"] * ref.hz and not self._hop_takeoff(F, vy, ref, f0 - 1, f0):
+                    self._wait_hold = f0 - 1  # still on the ground: the clip waits at its take-off
+                    return False
+            fe = int(ref.flight_end[f0])
+            self._air_until, self._hop = max(fe, i + fe - f0), (i, f0)
             return True
         nf = int(ref.next_flight[i])
-        if nf < 0 or (nf - i) > self.params["takeoff_window_s"] * ref.hz:
+        if nf < 0 or (nf - i) > pr["takeoff_window_s"] * ref.hz:
             return False
-        soles = self._soles(F)
-        h = float(F.com_total[1] - 0.5 * (soles["right"][1] + soles["left"][1]))
-        if vy > 0.0 and h >= self._hop_h_takeoff(ref, nf) and ref.com_vel[i][1] > 0.0:
+        if self._hop_takeoff(F, vy, ref, i, nf):
             self._air_until, self._hop = int(ref.flight_end[nf]), (i, nf)
             return True
         return False
+
+    def _hop_takeoff(self, F, vy, ref, i, nf) -> bool:
+        """The take-off rule: the COM rising at the clip's take-off height above the feet (flight at nf)
+        while the clip's COM rises at frame i."""
+        soles = self._soles(F)
+        h = float(F.com_total[1] - 0.5 * (soles["right"][1] + soles["left"][1]))
+        return vy > 0.0 and h >= self._hop_h_takeoff(ref, nf) and ref.com_vel[i][1] > 0.0
+
+    def _hop_clock(self, i) -> int:
+        """The clip frame the rows follow (hops): the clip's last contact frame while the model, late,
+        still pushes in the clip's flight; the clip's landing frame while the model, landed before the
+        clip, waits for the clip's clock (each at most the clip's flight: 0.13-0.15 s on the jumping jack)."""
+        if self._wait_hold >= 0:
+            return self._wait_hold
+        return max(i, self._land_hold)
 
     def _hop_frame(self, ref, i) -> int:
         """The clip frame a model in flight follows: the clip's flight start + the steps since the
@@ -408,17 +450,24 @@ class MuscleWholeBodyLayer(TrackingLayer):
         i = ref.index(t_s)
         F, v = self._read(state)
         qd = v[6:]
-        self._Rh = self._heading_rotation(ref, i) if pr["heading_frame"] else None
-        Rh = self._Rh if self._Rh is not None else np.eye(3)
-        # --- support ---------------------------------------------------------------------------
-        c_ref = self._contacts[i]
-        ref_stance = [sd for sd, c in zip(("right", "left"), c_ref) if c]
         cpts = []
         for cp in p.getContactPoints(bodyA=body):
             hit = self._foot_links.get(cp[3])
             if hit is not None and cp[2] != body:
                 cpts.append((hit[0], hit[1], np.asarray(cp[5], float)))
         touching = [sd for sd in ("right", "left") if any(c[0] == sd for c in cpts)]
+        Jc = F.com_jacobian()
+        c = F.com_total
+        cv = Jc @ v
+        air = False
+        if pr["flight"]:
+            air = self._hop_airborne(F, float(cv[1]), ref, i, touching)
+            i = self._hop_clock(i)  # landed before the clip: the clip's landing frame until the clip lands
+        self._Rh = self._heading_rotation(ref, i) if pr["heading_frame"] else None
+        Rh = self._Rh if self._Rh is not None else np.eye(3)
+        # --- support ---------------------------------------------------------------------------
+        c_ref = self._contacts[i]
+        ref_stance = [sd for sd, c in zip(("right", "left"), c_ref) if c]
         flat = self._flat_count = flat_step_counts(cpts, self._flat_count)
         stance = [sd for sd in ref_stance if sd in touching] or touching
         lifting = self._lifting_feet(stance, touching)
@@ -444,10 +493,6 @@ class MuscleWholeBodyLayer(TrackingLayer):
             corners += list(pts)
             bodies += pb
             counts.append(len(pts))
-        Jc = F.com_jacobian()
-        c = F.com_total
-        cv = Jc @ v
-        air = self.params["flight"] and self._hop_airborne(F, float(cv[1]), ref, i)
         if air:  # hops, from take-off to the clip's touch-down: no support in the model, whatever touches
             stance, corners, bodies, flat_feet, counts = [], [], [], [], []
         nc = len(corners)
