@@ -198,13 +198,25 @@ def test_jumping_jack_first_hop_leaves_the_ground_with_activation_dynamics():
     2 s (one flight of the clip, 0.133 s from 1.346 s): both feet leave the ground (PyBullet contact
     points, the episode's flight counter: >= MIN_FLIGHT_S without foot contact) and the character has
     not fallen. Measured seeds 0-2: flights 0.113 / 0.071 / 0.083 s, take-off 0.71 m/s (README
-    "muscle_whole_body hops"); the whole clip is not survived yet (falls at 2.0-3.9 s)."""
+    "muscle_whole_body hops"); the whole clip is not survived yet (falls at 2.4-4.8 s, seeds 0-9)."""
     r = sim_module.run_episode(EpisodeConfig(motion="jumping_jack", seed=0, duration_s=2.0,
                                              options={**PAIR, "f0_scale": 1.0 / CAL,
                                                       "activation_dynamics": "first_order"}), traces=False)
     assert r.reference_flights == 1
     assert r.flights >= 1, (r.flights, r.fall_reason, r.fall_time_s)
     assert r.survived, (r.fall_reason, r.fall_time_s)
+
+
+@pytest.mark.slow
+def test_jumping_jack_whole_clip_hop_count_with_activation_dynamics():
+    """The whole jumping jack at issue 16's setting, seed 1: at least the measured hop count and survival
+    (README "Hop timing": seeds 0-9 make 1,1,1,1,1,0,1,0,1,1 hops and fall at 2.4-4.8 s; seed 1 one hop
+    and a fall at 4.8 s, at 3.5 s before the hop timing rules). No hop, or a fall before 4 s, fails."""
+    r = sim_module.run_episode(EpisodeConfig(motion="jumping_jack", seed=1,
+                                             options={**PAIR, "f0_scale": 1.0 / CAL,
+                                                      "activation_dynamics": "first_order"}), traces=False)
+    assert r.reference_flights >= 1 and r.flights >= 1, (r.flights, r.fall_reason, r.fall_time_s)
+    assert r.survived or r.fall_time_s > 4.0, (r.fall_reason, r.fall_time_s)
 
 
 def test_walking_contacts_add_double_support_and_leave_stance_clips_alone(character):

@@ -39,9 +39,14 @@ the COM firmly.
 Hops (clips with flight phases only; the methods _hop_* and _flight_*): a constant-acceleration push to
 the clip's flight-time take-off speed, the model in flight from the push's end to the clip's touch-down
 (no support rows; soles and joints follow the clip's flight from the model's take-off on), no
-unloading before a two-foot take-off, lighter arm rows in push, flight and landing (README
-"muscle_whole_body hops": the first hop of the jumping jack leaves the ground at calibration 1 with
-activation dynamics; later ones do not yet).
+unloading before a two-foot take-off, lighter arm rows in push, flight and landing; the model's flight
+timed by the model, not the clock (option `hop_touchdown`: a model landing before the clip ends its flight
+and waits at the clip's landing frame; one still pushing when the clip's flight begins keeps pushing at the
+clip's last contact frame, at most takeoff_wait_s). README "muscle_whole_body hops" and "Hop timing":
+measured at calibration 1 with activation dynamics over seeds 0-9, the first hop of the jumping jack leaves
+the ground in 8 of 10 seeds, no later hop does (the first landing is 0.30 m wide where the clip's is 0.60,
+the push-to-flight switch saturates the muscles), and tracking is lost at ≈1.5 s because the shoulders
+cannot hold the clip's overhead arms.
 
 Walking-only rules (2026-12-17, README "Walking through the muscle-aware controller"): the clip's contacts
 extended by sole height (its labels have no double support), a landing foot keeps its swing row until it
@@ -462,7 +467,7 @@ class MuscleWholeBodyLayer(TrackingLayer):
         air = False
         if pr["flight"]:
             air = self._hop_airborne(F, float(cv[1]), ref, i, touching)
-            i = self._hop_clock(i)  # landed before the clip: the clip's landing frame until the clip lands
+            i = self._hop_clock(i)  # the clip frame the rows follow: held while the model is early or late
         self._Rh = self._heading_rotation(ref, i) if pr["heading_frame"] else None
         Rh = self._Rh if self._Rh is not None else np.eye(3)
         # --- support ---------------------------------------------------------------------------
