@@ -44,9 +44,9 @@ timed by the model, not the clock (option `hop_touchdown`: a model landing befor
 and waits at the clip's landing frame; one still pushing when the clip's flight begins keeps pushing at the
 clip's last contact frame, at most takeoff_wait_s). README "muscle_whole_body hops" and "Hop timing":
 measured at calibration 1 with activation dynamics over seeds 0-9, the first hop of the jumping jack leaves
-the ground in 8 of 10 seeds, no later hop does (the first landing is 0.30 m wide where the clip's is 0.60,
-the push-to-flight switch saturates the muscles), and tracking is lost at ≈1.5 s because the shoulders
-cannot hold the clip's overhead arms.
+the ground in 9 of 10 seeds, the second in 4, no later one (the first landing is 0.30 m wide where the clip's
+is 0.60, the push-to-flight switch saturates the muscles); every seed falls within 1.6-4.0 s, and tracking is
+lost at ≈1.5 s because the shoulders cannot hold the clip's overhead arms.
 
 Walking-only rules (2026-12-17, README "Walking through the muscle-aware controller"): the clip's contacts
 extended by sole height (its labels have no double support), a landing foot keeps its swing row until it
@@ -115,7 +115,7 @@ class MuscleWholeBodyLayer(TrackingLayer):
                  limit_kp: float = 400.0, limit_kd: float = 40.0, corner_height_m: float | str | None = "auto",
                  unload_s: float = 0.2, w_unload: float = 3.0, joint_inertia_weight: bool = False,
                  qdd_max: float | None = None, flight: bool | None = None, takeoff_margin: float = 1.15,
-                 takeoff_window_s: float = 0.15, push_window_s: float = 0.4, w_flight_foot: float = 10.0,
+                 takeoff_window_s: float = 0.15, push_window_s: float = 0.4, w_flight_foot: float = 3.0,
                  flight_foot_kp: float = 200.0, flight_foot_kd: float = 25.0, w_hop_upper: float = 0.3, hop_land_s: float = 0.3, hop_touchdown: bool = True,
                  takeoff_wait_s: float = 0.1,
                  support_lifting: bool = True, walk_com_h_pos: bool = False, heel_off_s: float = 0.25,
@@ -316,7 +316,9 @@ class MuscleWholeBodyLayer(TrackingLayer):
         return (v_need ** 2 - max(vy, 0.0) ** 2) / (2.0 * max(h_to - h, 0.02))
 
     def _flight_feet(self, add, F, v, c, cv, ref, i, stance, c_ref, Rh, air) -> None:
-        """Feet without support in a hop's flight or landing (not yet touching where the clip has
+        """Weight w_flight_foot 3 (was 10: at 10 the rows' 40-57 m/s² at the push-to-flight switch saturated
+        the leg muscles; seeds 0-9 of the jumping jack at calibration 1 with activation dynamics: 13 hops
+        leave the ground instead of 8, the second hop on 4 seeds; mean fall 3.23 s instead of 3.62 s). Feet without support in a hop's flight or landing (not yet touching where the clip has
         contact). In the model's flight each sole follows the clip's flight from its take-off on (the
         clip's frame f0 + steps since the model's take-off, to the clip's last flight frame): its
         height above the ground as the clip's (the feet leave the ground however early the push ended)
