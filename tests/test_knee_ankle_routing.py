@@ -152,7 +152,7 @@ _TOE_EXTENSORS = pytest.mark.xfail(strict=True, reason=(
     "EHL 5.34 / 4.82 / 3.60 against 3.40 / 4.01 / 4.16). Under the extensor retinacula at Rajagopal's edl_r/ehl_r "
     "points (branch h15o, commit e8391e0) they were within 6 %, but 4 of 10 healthy balance episodes fell (seeds 4, "
     "7, 8, 9); with the soles' torsional friction (branch h15d) the default balance is 9/10 as main, but the "
-    "muscle-aware controller's balance 7/10 against main's 9/10 (a sole-corner contact event main absorbs, README): "
+    "muscle-aware controller's balance 15/20 against main's 19/20 (seeds 0-19; a sole-corner contact event main absorbs, README): "
     "not adopted"))
 
 

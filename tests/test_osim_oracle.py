@@ -21,7 +21,7 @@ Dorsiflexion at -30 / -15° (+48 / +41 %) is our routing: the toe extensors' sin
 the ankle (deficit/assets/humanoid_muscles.yaml, "Known gap"; tests/test_knee_ankle_routing.py). Routed
 under the extensor retinacula at Rajagopal's points it came to +15 / +14 % (branch h15o, commit e8391e0),
 but 4 of 10 healthy balance episodes fell; re-measured with the soles' torsional friction (branch h15d) the
-default balance holds (9/10, as main) but the muscle-aware controller's drops to 7/10 (main 9/10), so that
+default balance holds (9/10, as main) but the muscle-aware controller's drops to 15/20 (main 19/20), so that
 routing is not shipped (README, "validate muscles").
 
 Hip external rotation: with the hand-placed paths it was +107 / +68 / +45 % at -20 / 0 / +20° rotation
