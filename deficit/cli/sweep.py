@@ -33,10 +33,10 @@ def _summary_title(summary) -> str:
                 f"computed in {cap['healthy_wall_s'] + cap['solve_wall_s']:.1f} s; {state})")
     capacity = (f"; capacity of {cap['jobs']} experiment(s): {cap['reused']} reused, {cap['ran']} computed"
                 if cap is not None else "")
-    shared = getattr(summary, "shared", 0)
-    retried += f", {shared} shared (simulated once with an identical episode)" if shared else ""
+    n_shared = getattr(summary, "shared", 0)
+    shared = f", {n_shared} shared (simulated once with an identical episode)" if n_shared else ""
     return (f"{summary.out_dir}  ({summary.total} episodes: {summary.skipped} reused, {summary.ran} run{retried}"
-            f"{rejected}, {summary.failed} failed to run or diverged{capacity}; {state})")
+            f"{shared}{rejected}, {summary.failed} failed to run or diverged{capacity}; {state})")
 
 
 def _summary_table(summary):

@@ -361,19 +361,22 @@ CLIP_CAPACITY_FILE = "clip_capacity.json"  # OUT/clip_capacity.json: the capacit
 CLIP_CAPACITY_VERSION = 1
 
 
-_CLIP_HEALTHY: dict = {}  # (model, motion) -> the clip's healthy motion at calibration 1, per process (clip jobs)
+_CLIP_HEALTHY: dict = {}  # (model, motion) -> the clip's healthy motion at calibration 1, in a clip-job worker
 
 
-def _clip_job(model: str, motion: str, target: str, side: str, levels: list, muscles: list, character=None) -> dict:
-    """One (motion, target, side) of `thesis_clip_capacity`, in this process or a worker."""
+def _clip_job(model: str, motion: str, target: str, side: str, levels: list, muscles: list, character=None,
+              cache: dict | None = None) -> dict:
+    """One (motion, target, side) of `thesis_clip_capacity`, in this process or a worker. `cache`: the
+    clip's healthy motion by (model, motion); default the worker process's own (_CLIP_HEALTHY)."""
     from deficit.experiments.clip_capacity import clip_capacity, clip_motion
     from deficit.experiments.plan import load_character
 
+    cache = _CLIP_HEALTHY if cache is None else cache
     character = character or load_character(model)
-    if (model, motion) not in _CLIP_HEALTHY:
-        _CLIP_HEALTHY.clear()  # one clip's inverse dynamics in memory at a time (jobs come by clip)
-        _CLIP_HEALTHY[model, motion] = clip_motion(motion, character, calibration=1.0)
-    healthy = _CLIP_HEALTHY[model, motion]
+    if (model, motion) not in cache:
+        cache.clear()  # one clip's inverse dynamics in memory at a time (jobs come by clip)
+        cache[model, motion] = clip_motion(motion, character, calibration=1.0)
+    healthy = cache[model, motion]
     return clip_capacity(motion, character, target, side, levels, 1.0, healthy=healthy, muscles=muscles)
 
 
@@ -383,7 +386,7 @@ def thesis_clip_capacity(out: Path, names: list[str], character=None, workers: i
     result} for every (motion, target, side) the experiments sweep, on their planned levels. No controller
     and no episode: the yardstick the survival and episode-capacity columns are read against. Stored in
     OUT/clip_capacity.json and reused while the plans and the files they read are unchanged. With
-    `workers` > 1 the jobs run in that many processes (each job is deterministic; the humanoid only)."""
+    `workers` > 1 the jobs run in that many processes (each job is deterministic: the same numbers)."""
     from deficit.experiments.capacity import capacity_jobs
     from deficit.experiments.config import load_experiment
     from deficit.experiments.fileio import atomic_write_json, read_json
@@ -416,7 +419,8 @@ def thesis_clip_capacity(out: Path, names: list[str], character=None, workers: i
                                                       mp_context=mp.get_context("spawn")) as pool:
             outs = list(pool.map(_clip_job, *zip(*args)))
     else:
-        outs = [_clip_job(*a, character=character) for a in args]
+        local: dict = {}
+        outs = [_clip_job(*a, character=character, cache=local) for a in args]
     results = {k: r for (k, _j, _m), r in zip(jobs, outs)}
     atomic_write_json(path, {"key": key, "results": results})
     return results

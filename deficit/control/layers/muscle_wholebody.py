@@ -316,14 +316,16 @@ class MuscleWholeBodyLayer(TrackingLayer):
         return (v_need ** 2 - max(vy, 0.0) ** 2) / (2.0 * max(h_to - h, 0.02))
 
     def _flight_feet(self, add, F, v, c, cv, ref, i, stance, c_ref, Rh, air) -> None:
-        """Weight w_flight_foot 3 (was 10: at 10 the rows' 40-57 m/s² at the push-to-flight switch saturated
-        the leg muscles; seeds 0-9 of the jumping jack at calibration 1 with activation dynamics: 13 hops
-        leave the ground instead of 8, the second hop on 4 seeds; mean fall 3.23 s instead of 3.62 s). Feet without support in a hop's flight or landing (not yet touching where the clip has
+        """Feet without support in a hop's flight or landing (not yet touching where the clip has
         contact). In the model's flight each sole follows the clip's flight from its take-off on (the
         clip's frame f0 + steps since the model's take-off, to the clip's last flight frame): its
         height above the ground as the clip's (the feet leave the ground however early the push ended)
         and its horizontal place relative to the COM as the clip's. Landing: the clip's sole relative to
-        the COM, vertically too (the legs reach for the ground)."""
+        the COM, vertically too (the legs reach for the ground).
+
+        Weight w_flight_foot 3: at 10 the rows asked 40-57 m/s² per sole at the push-to-flight switch and
+        saturated the leg muscles (jumping jack, seeds 0-9, calibration 1, activation dynamics: 13 hops
+        leave the ground instead of 8, mean fall 3.23 s instead of 3.62 s)."""
         pr = self.params
         soles = self._soles(F)
         j = self._hop_frame(ref, i) if air else i
